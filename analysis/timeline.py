@@ -1,0 +1,205 @@
+"""Posterior traces (or plain recordings) to rerun, for step-by-step review.
+
+Each recording gets its own subtree ``recordings/<name>/`` on one ``step`` timeline: the maze (walls,
+injuries, start, uncertain cells labelled and coloured by their current marginal), the observed
+position and, with ground truth, the true position and its trail; the posterior as a bar chart; each
+cell's marginal, ``p_true`` and the entropy as series. :func:`blueprint` lays this out, one tab per
+recording. Nothing here opens a viewer: the caller picks a sink (file, spawn, connect).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+STEP_TIMELINE = "step"
+ROOT = "recordings"
+
+# segmentation classes of the static maze
+_EMPTY, _WALL, _INJURY, _START, _UNCERTAIN = 0, 1, 2, 3, 4
+_CLASS_COLORS = {_EMPTY: (235, 235, 235), _WALL: (40, 40, 40), _INJURY: (220, 40, 40), _START: (60, 160, 60),
+                 _UNCERTAIN: (240, 200, 60)}
+_OPTION_COLORS = {"empty": np.array([235, 235, 235]), "wall": np.array([40, 40, 40]), "injury": np.array([220, 40, 40])}
+_OBSERVED, _TRUE = (40, 110, 230), (30, 170, 70)
+
+
+def entity(name: str, *parts: str) -> str:
+    import rerun as rr
+
+    return "/".join([ROOT, rr.escape_entity_path_part(name), *parts])
+
+
+def maze_image(scenario) -> np.ndarray:
+    """[H, W] class ids of the static maze (uncertain cells as their own class)."""
+    lut = {"#": _WALL, ".": _EMPTY, "S": _START, "H": _INJURY}
+    return np.array([[lut.get(ch, _UNCERTAIN) for ch in row] for row in scenario.grid], dtype=np.uint8)
+
+
+def _log_maze(rec, name: str, scenario) -> None:
+    import rerun as rr
+
+    rec.log(entity(name, "maze"), rr.AnnotationContext([
+        rr.AnnotationInfo(id=i, label=label, color=_CLASS_COLORS[i])
+        for i, label in ((_EMPTY, "empty"), (_WALL, "wall"), (_INJURY, "injury"), (_START, "start"),
+                         (_UNCERTAIN, "uncertain"))]), static=True)
+    rec.log(entity(name, "maze", "grid"), rr.SegmentationImage(maze_image(scenario), draw_order=0.0), static=True)
+
+
+def _cell_boxes(scenario) -> tuple[np.ndarray, list[str]]:
+    centers = np.array([[c + 0.5, r + 0.5] for r, c in map(scenario.cell_position, scenario.cell_labels)], dtype=np.float32)
+    return centers, list(scenario.cell_labels)
+
+
+def _position_columns(rec, path: str, steps: np.ndarray, rc: np.ndarray, color, radius: float) -> None:
+    import rerun as rr
+
+    xy = np.stack([rc[:, 1] + 0.5, rc[:, 0] + 0.5], axis=1).astype(np.float32)
+    rec.log(path, rr.Points2D.from_fields(colors=[color], radii=[radius], draw_order=10.0), static=True)
+    rec.send_columns(path, indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps)],
+                     columns=rr.Points2D.columns(positions=xy))
+
+
+def _log_episode_static(rec, name: str, episode) -> None:
+    """Maze, observed and true positions, trail, actions and rewards of one recording."""
+    import rerun as rr
+
+    from recorder import ACTION_NAMES
+
+    scenario = episode.scenario
+    _log_maze(rec, name, scenario)
+    steps = np.arange(len(episode.observations))
+    _position_columns(rec, entity(name, "maze", "observed"), steps, episode.observations, _OBSERVED, 0.3)
+    gt = episode.ground_truth
+    if gt is not None and gt.positions is not None:
+        n = len(gt.positions)
+        _position_columns(rec, entity(name, "maze", "true"), steps[:n], gt.positions, _TRUE, 0.22)
+        xy = np.stack([gt.positions[:, 1] + 0.5, gt.positions[:, 0] + 0.5], axis=1).astype(np.float32)
+        trail = entity(name, "maze", "trail")
+        rec.log(trail, rr.LineStrips2D.from_fields(colors=[_TRUE], radii=[0.05], draw_order=5.0), static=True)
+        for k in range(n):
+            rec.set_time(STEP_TIMELINE, sequence=k)
+            rec.log(trail, rr.LineStrips2D.from_fields(strips=[xy[: k + 1]]))
+        if gt.rewards is not None:
+            rec.send_columns(entity(name, "reward"), indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps[:n])],
+                             columns=rr.Scalars.columns(scalars=gt.rewards))
+    if episode.actions is not None and len(episode.actions):
+        text = [f"step {k}: {ACTION_NAMES[a]}" for k, a in enumerate(episode.actions)]
+        rec.send_columns(entity(name, "actions"), indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps[:-1])],
+                         columns=rr.TextLog.columns(text=text))
+
+
+def log_trace(rec, trace, name: str | None = None) -> None:
+    """Log one posterior :class:`~inference.Trace` (and its recording) under ``recordings/<name>``."""
+    import rerun as rr
+
+    episode = trace.episode
+    scenario = episode.scenario
+    name = name or Path(episode.path).stem
+    _log_episode_static(rec, name, episode)
+    steps = np.arange(len(trace.posterior))
+    index = [rr.TimeColumn(STEP_TIMELINE, sequence=steps)]
+    marg = trace.marginals  # [T+1, K]
+
+    # uncertain cells coloured by their marginal: Σ_option P(option) · colour(option)
+    centers, labels = _cell_boxes(scenario)
+    boxes = entity(name, "maze", "cells")
+    rec.log(boxes, rr.Boxes2D.from_fields(centers=centers, half_sizes=np.full_like(centers, 0.42), show_labels=True,
+                                          draw_order=3.0), static=True)
+    colors = np.zeros((len(steps), len(labels), 3))
+    text = [[""] * len(labels) for _ in steps]
+    col = 0
+    for j, (label, options) in enumerate(scenario.cells):
+        block = marg[:, col: col + len(options)]
+        colors[:, j] = block @ np.stack([_OPTION_COLORS[o] for o in options])
+        top = block.argmax(axis=1)
+        for k in range(len(steps)):
+            text[k][j] = f"{label}: {options[top[k]]} {block[k, top[k]]:.2f}"
+        col += len(options)
+    rec.send_columns(boxes, indexes=index, columns=rr.Boxes2D.columns(
+        colors=colors.reshape(-1, 3).astype(np.uint8), labels=[t for row in text for t in row],
+    ).partition(lengths=[len(labels)] * len(steps)))
+
+    # the posterior over θ as a bar chart (one call per step: bar charts do not batch)
+    bars = entity(name, "posterior")
+    for k in steps:
+        rec.set_time(STEP_TIMELINE, sequence=int(k))
+        rec.log(bars, rr.BarChart(trace.posterior[k]))
+
+    # series: each cell's marginal of every option but the first, p_true, entropy
+    col = 0
+    for label, options in scenario.cells:
+        for o, option in enumerate(options):
+            if o > 0:
+                path = entity(name, "marginals", f"cell{label}", option)
+                rec.log(path, rr.SeriesLines(names=f"cell {label} {option}"), static=True)
+                rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=marg[:, col + o]))
+        col += len(options)
+    if episode.ground_truth is not None:
+        p_true = trace.posterior[:, episode.ground_truth.theta]
+        rec.log(entity(name, "p_true"), rr.SeriesLines(names="P(true θ)", colors=[_TRUE]), static=True)
+        rec.send_columns(entity(name, "p_true"), indexes=index, columns=rr.Scalars.columns(scalars=p_true))
+    rec.log(entity(name, "entropy"), rr.SeriesLines(names="entropy (nats)"), static=True)
+    rec.send_columns(entity(name, "entropy"), indexes=index, columns=rr.Scalars.columns(scalars=trace.entropy))
+
+
+def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int = 64):
+    """A review layout: per recording a tab with the maze beside the posterior, the marginals and
+    p_true/entropy series."""
+    import rerun.blueprint as rrb
+
+    tabs = []
+    for name in list(names)[:max_tabs]:
+        maze = rrb.Spatial2DView(name="maze", origin=entity(name, "maze"))
+        if not with_posterior:
+            tabs.append(rrb.Horizontal(maze, rrb.Vertical(
+                rrb.TimeSeriesView(name="reward", origin=entity(name, "reward")),
+                rrb.TextLogView(name="actions", origin=entity(name, "actions"))), name=name))
+            continue
+        tabs.append(rrb.Horizontal(
+            maze,
+            rrb.Vertical(
+                rrb.BarChartView(name="P(θ | Z)", origin=entity(name, "posterior")),
+                rrb.TimeSeriesView(name="cell marginals", origin=entity(name, "marginals")),
+                rrb.TimeSeriesView(name="P(true θ), entropy", contents=[entity(name, "p_true"), entity(name, "entropy")]),
+            ),
+            column_shares=[2, 3], name=name,
+        ))
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(state="expanded"), collapse_panels=False)
+
+
+def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
+                default_blueprint=None, strict: bool = False):
+    """A rerun recording stream sinking where the user asked: an ``.rrd`` file, a spawned viewer,
+    and/or a viewer at ``connect``. Returns None when none was asked for."""
+    if rrd is None and not spawn and connect is None:
+        return None
+    import rerun as rr
+
+    rr.set_strict_mode(strict)
+    rec = rr.RecordingStream(application_id)
+    rec.set_log_time_enabled(False)
+    sinks = []
+    if rrd is not None:
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(rr.FileSink(str(rrd)))
+    if connect is not None:
+        sinks.append(rr.GrpcSink(connect))
+    if spawn:
+        rec.spawn(connect=False)
+        sinks.append(rr.GrpcSink())
+    rec.set_sinks(*sinks, default_blueprint=default_blueprint)
+    return rec
+
+
+def log_traces(rec, traces: Sequence, progress=None) -> list[str]:
+    """Log many traces; names are the recordings' file stems. Returns the names."""
+    names = []
+    for trace in traces:
+        name = Path(trace.episode.path).stem
+        log_trace(rec, trace, name)
+        names.append(name)
+        if progress is not None:
+            progress(1)
+    return names

@@ -1,0 +1,296 @@
+"""The inference engine: recordings (or a live stream) in, the posterior P_k(θ) over configurations out.
+
+A *method* supplies, per configuration θ, the log-likelihood of each new observation given the past
+(the factor of eq. (5) for step k) and its predicted next-action distribution π_θ(a | Z_0:k). The
+engine adds the prior, normalises in log space and derives what a user reviews: the posterior, the
+per-cell marginals, the MAP θ, the entropy and P(a_k | Z_0:k) = Σ_θ P_k(θ) π_θ(a | ·).
+
+Methods work on batches of recordings ``[R]`` and keep their own state; observations reach them as
+free-cell indices (see :class:`~recorder.scenario.World`). Nothing here reads ground truth.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from recorder import Episode, RecordingError, Scenario
+from recorder import topics
+
+
+class Method(Protocol):
+    """What a posterior method provides, batched over recordings [R] and configurations [Θ]."""
+
+    name: str
+    scenario: Scenario
+
+    def start(self, z0: np.ndarray) -> tuple[Any, np.ndarray]:
+        """Begin R recordings at observation z_0 [R]; returns (state, log P(z_0 | θ) [R, Θ])."""
+
+    def step(self, state: Any, z_next: np.ndarray, action: np.ndarray | None) -> tuple[Any, np.ndarray]:
+        """Advance by one observation z_{k+1} [R]; ``action`` [R] is a_k when conditioning on recorded
+        actions, else None (marginalised). Returns (state, log P(z_{k+1} (, a_k) | Z_0:k, θ) [R, Θ])."""
+
+    def action_probs(self, state: Any) -> np.ndarray:
+        """π_θ(a_k | Z_0:k) [R, Θ, A]: each configuration's prediction of the next action."""
+
+    def end(self, state: Any, terminated: np.ndarray) -> np.ndarray:
+        """Log-likelihood [R, Θ] of how each episode ended: ``terminated`` [R] True for a terminal
+        end, False for the horizon; methods without a model of the end return zeros."""
+
+    def select(self, state: Any, rows: np.ndarray | slice) -> Any:
+        """The state of a subset of the R recordings."""
+
+
+@dataclass(frozen=True)
+class Cells:
+    """How configurations map onto uncertain cells: ``onehot`` [Θ, K] over the K (cell, option) pairs."""
+
+    labels: tuple[str, ...]
+    columns: tuple[str, ...]  # "cell1_empty", ... one per (cell, option), in cell then option order
+    onehot: np.ndarray
+
+    @classmethod
+    def of(cls, scenario: Scenario) -> Cells:
+        columns, blocks = [], []
+        digits = scenario.digits_table
+        for j, (label, options) in enumerate(scenario.cells):
+            for o, option in enumerate(options):
+                columns.append(f"cell{label}_{option}")
+                blocks.append(digits[:, j] == o)
+        return cls(scenario.cell_labels, tuple(columns), np.stack(blocks, axis=1).astype(np.float64))
+
+
+def log_normalise(logp: np.ndarray) -> np.ndarray:
+    """Normalise log-probabilities over the last axis (rows of all -inf stay -inf)."""
+    m = logp.max(axis=-1, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        return logp - (m + np.log(np.exp(logp - m).sum(axis=-1, keepdims=True)))
+
+
+def entropy(p: np.ndarray) -> np.ndarray:
+    """Shannon entropy in nats over the last axis."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return -np.where(p > 0, p * np.log(p), 0.0).sum(axis=-1)
+
+
+def observation_indices(episode: Episode, scenario: Scenario | None = None) -> np.ndarray:
+    """Free-cell indices [T+1] of an episode's observations; an observation off the grid or on a
+    fixed wall is a :class:`RecordingError` naming the file and the step."""
+    scenario = scenario or episode.scenario
+    world = scenario.world
+    h, w = scenario.shape
+    rc = episode.observations
+    inside = (rc[:, 0] >= 0) & (rc[:, 0] < h) & (rc[:, 1] >= 0) & (rc[:, 1] < w)
+    if not inside.all():
+        k = int(np.flatnonzero(~inside)[0])
+        raise RecordingError(f"{episode.path}: {topics.OBSERVATION} at step {k}: ({rc[k, 0]}, {rc[k, 1]}) is off the "
+                             f"{h}x{w} grid of scenario {scenario.name!r}")
+    idx = world.index_of[rc[:, 0], rc[:, 1]]
+    if (idx < 0).any():
+        k = int(np.flatnonzero(idx < 0)[0])
+        raise RecordingError(f"{episode.path}: {topics.OBSERVATION} at step {k}: ({rc[k, 0]}, {rc[k, 1]}) is inside a "
+                             f"wall, which every configuration rules out")
+    return idx
+
+
+@dataclass(frozen=True)
+class Trace:
+    """The posterior of one recording at every step 0..T.
+
+    ``posterior`` [T+1, Θ]; ``log_evidence`` [T+1] (log P(Z_0:k) under the prior); ``action_probs``
+    [T+1, A] is P(a_k | Z_0:k), the prediction of the action that follows observation k; marginals
+    [T+1, K] follow :class:`Cells`.
+    """
+
+    episode: Episode
+    method: str
+    posterior: np.ndarray
+    log_evidence: np.ndarray
+    action_probs: np.ndarray
+    theta_action_probs: np.ndarray  # [T+1, Θ, A]
+    cells: Cells
+
+    @property
+    def marginals(self) -> np.ndarray:
+        return self.posterior @ self.cells.onehot
+
+    @property
+    def theta_map(self) -> np.ndarray:
+        return self.posterior.argmax(axis=-1)
+
+    @property
+    def entropy(self) -> np.ndarray:
+        return entropy(self.posterior)
+
+
+def _prior(prior: np.ndarray | None, n_theta: int) -> np.ndarray:
+    if prior is None:
+        return np.full(n_theta, -np.log(n_theta))
+    prior = np.asarray(prior, dtype=np.float64)
+    if prior.shape != (n_theta,) or (prior < 0).any() or not np.isfinite(prior).all() or prior.sum() <= 0:
+        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive sum, got shape {prior.shape}")
+    with np.errstate(divide="ignore"):
+        return np.log(prior / prior.sum())
+
+
+def run_batch(
+    method: Method,
+    episodes: Sequence[Episode],
+    prior: np.ndarray | None = None,
+    use_actions: bool = False,
+) -> list[Trace]:
+    """Replay ``episodes`` through ``method`` together, vectorised over recordings, configurations and
+    actions. Recordings of different lengths run in one batch: they are ordered by length so the
+    ones still running form a prefix. ``use_actions`` conditions on recorded actions where a
+    recording has them. Returns one :class:`Trace` per episode, in input order."""
+    scenario = method.scenario
+    n_theta = scenario.n_theta
+    for ep in episodes:
+        if ep.scenario.sha256 != scenario.sha256:
+            raise RecordingError(f"{ep.path}: recording is of scenario {ep.scenario.name!r} "
+                                 f"({ep.scenario.sha256[:12]}…), the method models {scenario.name!r} "
+                                 f"({scenario.sha256[:12]}…)")
+    if not episodes:
+        return []
+    log_prior = _prior(prior, n_theta)
+    order = np.argsort([-ep.n_steps for ep in episodes], kind="stable")
+    eps = [episodes[i] for i in order]
+    n = len(eps)
+    lengths = np.array([ep.n_steps for ep in eps])
+    t_max = int(lengths.max())
+    z = np.zeros((n, t_max + 1), dtype=np.int64)
+    acts = np.full((n, max(t_max, 1)), -1, dtype=np.int64)
+    has_actions = np.zeros(n, dtype=bool)
+    for i, ep in enumerate(eps):
+        z[i, : ep.n_steps + 1] = observation_indices(ep, scenario)
+        if use_actions and ep.actions is not None:
+            acts[i, : ep.n_steps] = ep.actions
+            has_actions[i] = True
+    if use_actions and has_actions.any() and not has_actions.all():
+        raise RecordingError(f"{eps[int(np.flatnonzero(~has_actions)[0])].path}: --use-actions, but this recording has "
+                             f"no {topics.ACTION} messages (others in the batch do)")
+    use_actions = use_actions and bool(has_actions.all())
+    ended = np.array([ep.end_reason for ep in eps], dtype=object)
+
+    logpost = np.full((n, t_max + 1, n_theta), -np.inf)
+    log_evidence = np.full((n, t_max + 1), -np.inf)
+    act_theta = np.full((n, t_max + 1, n_theta, 4), 0.25)
+
+    state, ll = method.start(z[:, 0])
+    cum = log_prior + ll  # [R, Θ] unnormalised log posterior
+    cum = _apply_end(method, state, cum, lengths == 0, ended, slice(0, n))
+    _store(0, slice(0, n), cum, logpost, log_evidence, act_theta, method.action_probs(state), eps)
+    for k in range(1, t_max + 1):
+        live = int((lengths >= k).sum())
+        if live < cum.shape[0]:
+            state = method.select(state, slice(0, live))
+            cum = cum[:live]
+        state, ll = method.step(state, z[:live, k], acts[:live, k - 1] if use_actions else None)
+        cum = cum + ll
+        cum = _apply_end(method, state, cum, lengths[:live] == k, ended[:live], slice(0, live))
+        _store(k, slice(0, live), cum, logpost, log_evidence, act_theta, method.action_probs(state), eps)
+
+    cells = Cells.of(scenario)
+    traces: list[Trace | None] = [None] * n
+    for i, ep in enumerate(eps):
+        t = ep.n_steps + 1
+        post = np.exp(logpost[i, :t])
+        p_act = np.einsum("kt,kta->ka", post, act_theta[i, :t])
+        traces[order[i]] = Trace(ep, method.name, post, log_evidence[i, :t], p_act, act_theta[i, :t], cells)
+    return traces  # type: ignore[return-value]
+
+
+def _apply_end(method, state, cum, ends_now, reasons, rows) -> np.ndarray:
+    """Condition the recordings that end at this step on how they ended (``terminated`` or the
+    horizon); a cut-off or interrupted recording says nothing about its end."""
+    known = ends_now & np.isin(reasons, (topics.TERMINATED, topics.TRUNCATED))
+    if not known.any():
+        return cum
+    ll = method.end(state, reasons == topics.TERMINATED)
+    return cum + np.where(known[:, None], ll, 0.0)
+
+
+def _store(k, rows, cum, logpost, log_evidence, act_theta, p_act, eps) -> None:
+    finite = np.isfinite(cum).any(axis=1)
+    if not finite.all():
+        i = int(np.flatnonzero(~finite)[0])
+        ep = eps[i]
+        r, c = ep.observations[k]
+        raise RecordingError(f"{ep.path}: step {k}: observation ({r}, {c}) is impossible under every configuration "
+                             f"of {ep.scenario.name!r} given the steps before it")
+    logpost[rows, k] = log_normalise(cum)
+    with np.errstate(invalid="ignore"):
+        m = cum.max(axis=1)
+        log_evidence[rows, k] = m + np.log(np.exp(cum - m[:, None]).sum(axis=1))
+    act_theta[rows, k] = p_act
+
+
+class OnlineFilter:
+    """Step-by-step posterior for a live session: :meth:`update` with each new observation.
+
+    Each update costs the same at step 100 as at step 1 (the method's state is a fixed-size summary
+    of the past). ``observation`` is (row, col).
+    """
+
+    def __init__(self, method: Method, prior: np.ndarray | None = None):
+        self.method = method
+        self.scenario = method.scenario
+        self.cells = Cells.of(self.scenario)
+        self._log_prior = _prior(prior, self.scenario.n_theta)
+        self._state = None
+        self._cum: np.ndarray | None = None
+        self.k = -1
+
+    def _index(self, observation: tuple[int, int]) -> int:
+        r, c = map(int, observation)
+        h, w = self.scenario.shape
+        if not (0 <= r < h and 0 <= c < w) or self.scenario.world.index_of[r, c] < 0:
+            raise ValueError(f"observation at step {self.k + 1}: ({r}, {c}) is off the grid or inside a wall")
+        return int(self.scenario.world.index_of[r, c])
+
+    def update(self, observation: tuple[int, int], action: int | None = None) -> StepPosterior:
+        """Add observation z_k; ``action`` is a_{k-1} (the action that led to it) when known and
+        wanted. Returns the posterior after z_0..z_k."""
+        z = np.array([self._index(observation)])
+        if self._state is None:
+            self._state, ll = self.method.start(z)
+            cum = self._log_prior + ll
+        else:
+            a = None if action is None else np.array([int(action)])
+            self._state, ll = self.method.step(self._state, z, a)
+            cum = self._cum + ll
+        if not np.isfinite(cum).any():
+            raise ValueError(f"observation at step {self.k + 1}: {tuple(observation)} is impossible under every configuration")
+        self._cum = cum
+        self.k += 1
+        return self.posterior()
+
+    def finish(self, terminated: bool) -> StepPosterior:
+        """Condition on how the episode ended (terminal state or horizon)."""
+        self._cum = self._cum + self.method.end(self._state, np.array([terminated]))
+        return self.posterior()
+
+    def posterior(self) -> StepPosterior:
+        post = np.exp(log_normalise(self._cum[0]))
+        theta_act = self.method.action_probs(self._state)[0]
+        return StepPosterior(self.k, post, post @ self.cells.onehot, int(post.argmax()), float(entropy(post)),
+                             post @ theta_act, self.cells)
+
+
+@dataclass(frozen=True)
+class StepPosterior:
+    """The posterior after observation ``k``: P_k(θ) [Θ], cell marginals [K], MAP θ, entropy (nats) and
+    the next-action prediction P(a_k | Z_0:k) [A]."""
+
+    k: int
+    posterior: np.ndarray
+    marginals: np.ndarray
+    theta_map: int
+    entropy: float
+    action_probs: np.ndarray
+    cells: Cells

@@ -1,0 +1,106 @@
+"""Method ``exact``: the forward algorithm over the hidden (position, rescued set) under every θ.
+
+With the scenario's true dynamics, observation model and the planner's Boltzmann policy, the
+likelihood factor of eq. (5) is computed exactly:
+
+    α_{k+1}(s') = O(z_{k+1} | s') Σ_s α_k(s) [s not terminal] Σ_a π_θ(a | z_k, m(s)) T(s' | s, a)
+
+with α_0(s) = δ(s = start) O(z_0 | start). Messages are normalised per (θ, recording) at every step
+and the normalisers accumulate into the log evidence. A path that already reached a terminal state
+gets no weight once a later observation arrives; :meth:`ExactMethod.end` conditions the last step on
+how the episode ended. All arrays are θ-major: ``alpha`` is [Θ, R, M, F].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from recorder import Scenario
+from recorder.agents import planner_q
+from recorder.sim import boltzmann
+
+
+@dataclass(frozen=True)
+class ExactState:
+    alpha: np.ndarray  # [Θ, R, M, F] normalised forward messages
+    z: np.ndarray  # [R] current observation
+
+
+class ExactMethod:
+    """The exact Bayes filter under the planner model with Boltzmann parameter ``eta``."""
+
+    name = "exact"
+
+    def __init__(self, scenario: Scenario, eta: float | None = None):
+        self.scenario = scenario
+        self.eta = scenario.eta if eta is None else float(eta)
+        world = scenario.world
+        n_theta, n_free = world.wall.shape
+        n_masks = world.n_masks
+        self._n = (n_theta, n_masks, n_free)
+        # (II) behaviour model, per observed cell: π[z, θ, m, a]
+        self._pi = np.ascontiguousarray(boltzmann(planner_q(scenario), self.eta).transpose(2, 0, 1, 3))
+        self._move = world.move_probs  # [A, 4]
+        # position transition per θ: G[θ, p*4 + d, p'] = [next_pos(θ, p, d) = p']
+        g = np.zeros((n_theta, n_free, 4, n_free))
+        t, p, d = np.meshgrid(np.arange(n_theta), np.arange(n_free), np.arange(4), indexing="ij")
+        g[t, p, d, world.next_pos] = 1.0
+        self._g = g.reshape(n_theta, n_free * 4, n_free)
+        # rescuing: entering p' with site bit b moves mass from mask m' ^ b to m' (when b ⊆ m')
+        masks = np.arange(n_masks)[None, :, None]
+        bit = world.site_bit[:, None, :]  # [Θ, 1, F]
+        self._has_bit = ((masks & bit) == bit)[:, None]  # [Θ, 1, M, F]
+        self._src = np.broadcast_to(masks ^ bit, (n_theta, n_masks, n_free))[:, None]  # [Θ, 1, M, F]
+        self._is_site = (bit != 0)[:, None]  # [Θ, 1, 1, F]
+        # (I) observation model, indexed by the observation: O[θ, z, p]
+        self._obs = np.ascontiguousarray(world.obs_probs.transpose(0, 2, 1))
+        self._term = world.terminal()[:, None]  # [Θ, 1, M, F]
+        self._start = world.start
+
+    def start(self, z0: np.ndarray) -> tuple[ExactState, np.ndarray]:
+        n_theta, n_masks, n_free = self._n
+        r = len(z0)
+        alpha = np.zeros((n_theta, r, n_masks, n_free))
+        alpha[:, :, 0, self._start] = self._obs[:, z0, self._start]
+        return self._normalise(alpha, z0)
+
+    def _normalise(self, alpha: np.ndarray, z: np.ndarray) -> tuple[ExactState, np.ndarray]:
+        c = alpha.sum(axis=(2, 3))  # [Θ, R]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            alpha = np.where(c[:, :, None, None] > 0, alpha / c[:, :, None, None], 0.0)
+            ll = np.log(c).T  # [R, Θ]
+        return ExactState(alpha, z), ll
+
+    def step(self, state: ExactState, z_next: np.ndarray, action: np.ndarray | None) -> tuple[ExactState, np.ndarray]:
+        n_theta, n_masks, n_free = self._n
+        r = len(z_next)
+        w = np.where(self._term, 0.0, state.alpha)  # [Θ, R, M, F] paths that have not ended
+        pi = self._pi[state.z].transpose(1, 0, 2, 3)  # [Θ, R, M, A]
+        if action is None:
+            d = pi @ self._move  # [Θ, R, M, 4] direction probabilities, action marginalised
+        else:
+            pa = np.take_along_axis(pi, action[None, :, None, None], axis=3)  # [Θ, R, M, 1]
+            d = pa * self._move[action][None, :, None, :]
+        c = w[..., None] * d[:, :, :, None, :]  # [Θ, R, M, F, 4]
+        moved = (c.reshape(n_theta, r * n_masks, n_free * 4) @ self._g).reshape(n_theta, r, n_masks, n_free)
+        src = np.take_along_axis(moved, np.broadcast_to(self._src, moved.shape), axis=2)
+        rescued = np.where(self._has_bit, moved + np.where(self._is_site, src, 0.0), 0.0)
+        alpha = rescued * self._obs[:, z_next][:, :, None, :]  # (I) O(z_{k+1} | p')
+        return self._normalise(alpha, z_next)
+
+    def action_probs(self, state: ExactState) -> np.ndarray:
+        w = np.where(self._term, 0.0, state.alpha).sum(axis=3)  # [Θ, R, M]
+        tot = w.sum(axis=2, keepdims=True)
+        w = np.where(tot > 0, w / np.where(tot > 0, tot, 1.0), 1.0 / w.shape[2])
+        pi = self._pi[state.z]  # [R, Θ, M, A]
+        return np.einsum("trm,rtma->rta", w, pi)
+
+    def end(self, state: ExactState, terminated: np.ndarray) -> np.ndarray:
+        p_term = np.where(self._term, state.alpha, 0.0).sum(axis=(2, 3)).T  # [R, Θ]
+        with np.errstate(divide="ignore"):
+            return np.log(np.where(terminated[:, None], p_term, 1.0 - p_term).clip(0.0, 1.0))
+
+    def select(self, state: ExactState, rows) -> ExactState:
+        return ExactState(state.alpha[:, rows], state.z[rows])

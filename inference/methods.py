@@ -1,0 +1,47 @@
+"""The registry of posterior methods: ``exact`` here; the learned method and the baselines register
+themselves from their own modules."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from recorder import Scenario
+
+from .engine import Method
+from .exact import ExactMethod
+
+MethodFactory = Callable[..., Method]
+_METHODS: dict[str, MethodFactory] = {"exact": lambda scenario, eta=None, **_: ExactMethod(scenario, eta)}
+
+
+def register_method(name: str, factory: MethodFactory) -> None:
+    """Make ``factory(scenario, eta=None, **options)`` available as method ``name``."""
+    _METHODS[name] = factory
+
+
+def method_names() -> list[str]:
+    _load_plugins()
+    return sorted(_METHODS)
+
+
+def make_method(name: str, scenario: Scenario, eta: float | None = None, **options) -> Method:
+    """Build method ``name`` for ``scenario`` (``eta``: the behaviour model's Boltzmann parameter)."""
+    _load_plugins()
+    if name not in _METHODS:
+        raise ValueError(f"unknown method {name!r}; choose one of {', '.join(sorted(_METHODS))}")
+    return _METHODS[name](scenario, eta=eta, **options)
+
+
+def _load_plugins() -> None:
+    """Import the modules that register further methods (they may need torch)."""
+    import importlib
+
+    for module in _PLUGINS:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name != module:
+                raise
+
+
+_PLUGINS: list[str] = []

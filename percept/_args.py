@@ -1,0 +1,92 @@
+"""Command-line flags from frozen config dataclasses (CleanRL's ``Args`` style).
+
+Each field's one-line docstring (the string literal right under it) becomes its ``--help`` text.
+Fields marked ``positional`` in their metadata become positional arguments; ``list[...]`` fields
+take one or more values; ``bool`` fields are switches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """{field name: docstring} of the attribute docstrings in ``cls``'s source."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):
+        return {}
+    docs: dict[str, str] = {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            if isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                docs[node.target.id] = nxt.value.value.strip()
+    return docs
+
+
+def _base(tp: Any) -> tuple[Any, bool]:
+    """(inner type, optional) of ``X | None``."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return args[0], True
+    return tp, False
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls: type) -> None:
+    """Add one flag (or positional) per field of dataclass ``cls``."""
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp, optional = _base(hints[f.name])
+        help_text = docs.get(f.name, "")
+        default = None if f.default is dataclasses.MISSING else f.default
+        if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+            default = f.default_factory()  # type: ignore[misc]
+        kwargs: dict[str, Any] = {"help": help_text + (f" (default: {default})" if default not in (None, False, [], ()) else "")}
+        choices = f.metadata.get("choices")
+        if choices:
+            kwargs["choices"] = choices
+        if typing.get_origin(tp) in (list, tuple):
+            inner = typing.get_args(tp)[0]
+            kwargs.update(type=inner, nargs="+" if f.metadata.get("positional") else "*")
+        elif tp is bool:
+            kwargs.update(action=argparse.BooleanOptionalAction, default=default)
+        else:
+            kwargs.update(type=tp if tp in (int, float, str, Path) else str)
+        if f.metadata.get("positional"):
+            kwargs.pop("default", None)
+            parser.add_argument(f.name, metavar=f.name.upper(), **kwargs)
+        else:
+            if tp is not bool:
+                kwargs["default"] = default
+            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kwargs)
+
+
+def config_from_args(cls: type[T], ns: argparse.Namespace) -> T:
+    """Build ``cls`` from parsed flags; the dataclass's ``__post_init__`` validates."""
+    values = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+    return cls(**values)
+
+
+def resolved(config: Any) -> dict[str, Any]:
+    """The config as plain JSON-able values (paths as strings), for metadata."""
+    out = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        if isinstance(v, Path):
+            v = str(v)
+        elif isinstance(v, (list, tuple)):
+            v = [str(x) if isinstance(x, Path) else x for x in v]
+        out[f.name] = v
+    return out

@@ -1,0 +1,63 @@
+"""The ``percept`` command: one subcommand per module in :mod:`percept.commands`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import sys
+
+from recorder._version import __version__
+
+from ._args import add_config_args, config_from_args
+
+COMMANDS = ("demo", "record", "inspect", "infer")
+
+
+class CommandError(Exception):
+    """A user-facing failure: printed as one line, exit status 2."""
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="percept",
+        description="Learn what a person perceives from how they move: record maze sessions, infer the "
+                    "posterior over layouts, review it in rerun.",
+    )
+    parser.add_argument("--version", action="version", version=f"percept {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        module = importlib.import_module(f"percept.commands.{name}")
+        p = sub.add_parser(name, help=module.HELP, description=module.__doc__)
+        add_config_args(p, module.Config)
+        p.set_defaults(_module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    ns = parser.parse_args(argv)
+    module = ns._module
+    try:
+        config = config_from_args(module.Config, ns)
+    except ValueError as e:
+        parser.error(f"{ns.command}: {e}")
+    signal.signal(signal.SIGTERM, _interrupt)
+    from recorder import RecordingError, ScenarioError
+
+    try:
+        return int(module.run(config) or 0)
+    except KeyboardInterrupt:
+        print(f"percept {ns.command}: interrupted", file=sys.stderr)
+        return 130
+    except (CommandError, RecordingError, ScenarioError) as e:
+        print(f"percept {ns.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""Replay recordings through a posterior method; write a parquet table of every step and, on
+request, a rerun timeline (``--rrd`` file, ``--spawn`` a viewer, or ``--connect`` to one)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HELP = "infer the posterior over configurations from recordings"
+
+
+@dataclass(frozen=True)
+class Config:
+    recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
+    """recording files and folders (searched for *.mcap)"""
+    method: str = "exact"
+    """posterior method: exact (or learned, trajectory, supervised with a model bank)"""
+    out: Path = Path("results.parquet")
+    """parquet file of one row per (recording, method, step)"""
+    rrd: Path | None = None
+    """save the rerun timeline to this .rrd file"""
+    spawn: bool = False
+    """spawn a rerun viewer and stream the timeline to it"""
+    connect: str | None = None
+    """stream the timeline to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy"""
+    eta: float | None = None
+    """behaviour model's Boltzmann η (default: each recording's own η, else the scenario's)"""
+    use_actions: bool = False
+    """condition on the recorded actions instead of marginalising the unobserved action"""
+    prior: str | None = None
+    """prior over θ: comma-separated weights, or a path to a JSON list (default: uniform)"""
+    bank: Path | None = None
+    """model bank folder for learned methods (default: the bank shipped for the scenario)"""
+    batch_size: int = 512
+    """recordings replayed together in one vectorised batch"""
+    seed: int = 0
+    """seed for any method that samples (the exact filter does not)"""
+
+    def __post_init__(self):
+        if not self.recordings:
+            raise ValueError("give at least one recording file or folder")
+        if self.batch_size < 1:
+            raise ValueError("--batch-size must be at least 1")
+
+
+def parse_prior(spec: str | None, n_theta: int):
+    import json
+
+    import numpy as np
+
+    if spec is None:
+        return None
+    path = Path(spec)
+    values = json.loads(path.read_text()) if path.exists() else [float(v) for v in spec.split(",")]
+    prior = np.asarray(values, dtype=np.float64)
+    if prior.shape != (n_theta,):
+        raise ValueError(f"--prior has {prior.size} values, the scenario has {n_theta} configurations")
+    return prior
+
+
+def infer(config: Config, quiet: bool = False):
+    """Run the configured inference; returns (results frame, traces)."""
+    import polars as pl
+    from tqdm import tqdm
+
+    from analysis.results import traces_to_frame
+    from inference import run_batch
+    from inference.methods import make_method
+    from recorder import find_recordings, read
+
+    from ..cli import CommandError
+
+    paths = find_recordings(config.recordings)
+    if not paths:
+        raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
+    episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=quiet)]
+    groups: dict[tuple, list] = {}
+    for ep in episodes:
+        eta = config.eta if config.eta is not None else (ep.metadata_float("eta") or ep.scenario.eta)
+        groups.setdefault((ep.scenario.sha256, eta), []).append(ep)
+    frames, traces = [], []
+    with tqdm(total=sum(ep.n_steps + 1 for ep in episodes), desc=f"infer {config.method}", unit="step",
+              disable=quiet) as bar:
+        for (_, eta), eps in groups.items():
+            scenario = eps[0].scenario
+            try:
+                method = make_method(config.method, scenario, eta=eta, bank=config.bank, seed=config.seed)
+                prior = parse_prior(config.prior, scenario.n_theta)
+            except ValueError as e:
+                raise CommandError(str(e)) from None
+            for lo in range(0, len(eps), config.batch_size):
+                batch = [ep.without_ground_truth() for ep in eps[lo: lo + config.batch_size]]
+                out = run_batch(method, batch, prior=prior, use_actions=config.use_actions)
+                # re-attach ground truth for scoring only, after the posterior is computed
+                for tr, ep in zip(out, eps[lo: lo + config.batch_size]):
+                    object.__setattr__(tr, "episode", ep)
+                traces.extend(out)
+                frames.append(traces_to_frame(out, eta=eta, use_actions=config.use_actions))
+                bar.update(sum(ep.n_steps + 1 for ep in batch))
+    return pl.concat(frames, how="diagonal_relaxed"), traces
+
+
+def run(config: Config) -> int:
+    import polars as pl
+    from tqdm import tqdm
+
+    from analysis.results import P_TRUE, RECORDING, STEP, write_results
+    from analysis.timeline import blueprint, log_traces, open_stream
+
+    frame, traces = infer(config)
+    write_results(frame, config.out)
+    mean_p = frame.sort(STEP).group_by(RECORDING).agg(pl.col(P_TRUE).last())[P_TRUE].mean()
+    summary = f"wrote {frame.height} rows for {len(traces)} recordings to {config.out}"
+    if mean_p is not None:
+        summary += f"; mean P(true θ) at the last step: {mean_p:.3f}"
+    print(summary)
+    names = [Path(t.episode.path).stem for t in traces]
+    rec = open_stream("percept_infer", config.rrd, config.spawn, config.connect, default_blueprint=blueprint(names))
+    if rec is not None:
+        with tqdm(total=len(traces), desc="rerun", unit="recording") as bar:
+            log_traces(rec, traces, progress=bar.update)
+        rec.flush()
+        if config.rrd is not None:
+            print(f"wrote rerun timeline to {config.rrd} (open with: rerun {config.rrd})")
+    return 0

@@ -1,0 +1,53 @@
+"""Print what a recording holds: scenario, agent, η, seed, steps, channels, and the true θ if known."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HELP = "summarise a recording"
+
+
+@dataclass(frozen=True)
+class Config:
+    file: list[Path] = field(default_factory=list, metadata={"positional": True})
+    """recording(s) to describe"""
+
+
+def describe(episode) -> str:
+    """A human-readable summary of an :class:`~recorder.Episode`."""
+    from recorder import topics
+
+    m = episode.metadata
+    s = episode.scenario
+    end = episode.end_reason or "none (file cut off: recovered up to its last complete chunk)"
+    lines = [
+        f"{episode.path}",
+        f"  scenario     {s.name}  sha256 {s.sha256[:16]}…  {s.shape[0]}x{s.shape[1]} grid, "
+        f"{len(s.cells)} uncertain cells, {s.n_theta} configurations",
+        f"  agent        {episode.agent}  η {m.get('eta', '?')}  seed {m.get('seed', '?')}"
+        + (f"  episode {m['episode']}" if "episode" in m else "")
+        + (f"  participant {m['participant']}" if "participant" in m else ""),
+        f"  steps        {episode.n_steps} actions, {len(episode.observations)} observations (horizon {m.get('horizon', '?')})",
+        f"  ended        {end}",
+        f"  created      {m.get('created_at', '?')} by percept {m.get('percept_version', '?')}",
+        "  channels",
+    ]
+    for topic in sorted(episode.channel_counts):
+        lines.append(f"    {topic:<24} {episode.channel_counts[topic]:>6} messages")
+    if episode.ground_truth is not None:
+        gt = episode.ground_truth
+        cells = ", ".join(f"{k}={v}" for k, v in sorted(gt.cells.items()))
+        total = f"  return {gt.rewards.sum():.2f}" if gt.rewards is not None else ""
+        lines.append(f"  true θ       {gt.theta}  ({cells}){total}")
+    else:
+        lines.append(f"  true θ       unknown (no {topics.GT_THETA})")
+    return "\n".join(lines)
+
+
+def run(config: Config) -> int:
+    from recorder import read
+
+    for path in config.file:
+        print(describe(read(path)))
+    return 0

@@ -1,0 +1,60 @@
+"""Record simulated sessions: one MCAP file per episode, ``--episodes`` per configuration θ."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+HELP = "record simulated sessions to MCAP files"
+
+
+@dataclass(frozen=True)
+class Config:
+    scenario: str = "rescue"
+    """shipped scenario name or path to a scenario TOML file"""
+    agent: str = "planner"
+    """simulated human: planner, random (or drqn once a model bank is installed)"""
+    theta: str = "all"
+    """configurations to record: 'all', an index, or a comma-separated list like 0,7,21"""
+    episodes: int = 10
+    """episodes per configuration"""
+    seed: int = 0
+    """seed; each episode draws from its own generator keyed by (seed, θ, episode)"""
+    out: Path = Path("recordings/new")
+    """folder to write the .mcap files into"""
+    eta: float | None = None
+    """Boltzmann η of the simulated human (default: the scenario's human.eta)"""
+    flush_every_steps: int = 1
+    """flush a chunk to disk every N steps: a killed recorder loses at most N steps"""
+
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+        if self.flush_every_steps < 1:
+            raise ValueError("--flush-every-steps must be at least 1")
+        if self.eta is not None and self.eta < 0:
+            raise ValueError("--eta must be non-negative")
+
+
+def run(config: Config) -> int:
+    from tqdm import tqdm
+
+    from recorder import load_scenario, make_agent, record
+    from recorder.scenario import parse_theta_list
+
+    from .._args import resolved
+    from ..cli import CommandError
+
+    scenario = load_scenario(config.scenario)
+    try:
+        thetas = parse_theta_list(config.theta, scenario)
+        agent = make_agent(config.agent, scenario, config.eta)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
+    total = len(thetas) * config.episodes
+    with tqdm(total=total, unit="episode", desc=f"record {scenario.name}/{agent.name}") as bar:
+        paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, resolved(config),
+                       flush_every_steps=config.flush_every_steps, progress=lambda done, steps: bar.update(done))
+    print(f"wrote {len(paths)} recordings of {scenario.name!r} ({agent.name}, θ {config.theta}, seed {config.seed}) "
+          f"to {config.out}/")
+    return 0

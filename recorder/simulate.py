@@ -1,0 +1,161 @@
+"""Batched simulated sessions: roll out many episodes in lockstep, in memory or into MCAP files."""
+
+from __future__ import annotations
+
+import datetime as _dt
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import topics
+from .agents import Agent
+from .recording import RecordingWriter
+from .scenario import Scenario
+from .sim import episode_rngs, observe, reset, step
+
+
+@dataclass(frozen=True)
+class StepBatch:
+    """Step ``k`` of a batch: for each episode, whether it is still running, observation z_k, the
+    action a_{k-1} that led here (-1 at k = 0), the true state and reward, and whether the episode
+    ends at this step (``terminated`` or at the horizon)."""
+
+    k: int
+    active: np.ndarray  # [E] bool
+    z: np.ndarray  # [E] free-cell index
+    prev_action: np.ndarray  # [E]
+    pos: np.ndarray  # [E]
+    rescued: np.ndarray  # [E]
+    reward: np.ndarray  # [E]
+    terminated: np.ndarray  # [E] bool
+    truncated: np.ndarray  # [E] bool
+
+
+def rollout(scenario: Scenario, agent: Agent, thetas: np.ndarray, episodes: np.ndarray, seed: int) -> Iterator[StepBatch]:
+    """Run one episode per (θ, episode index) pair, in lockstep; yields every step 0..T.
+
+    Each episode draws from its own generator keyed by (seed, θ, episode index), so an episode is the
+    same whatever batch it runs in.
+    """
+    world = scenario.world
+    thetas = np.asarray(thetas, dtype=np.int64)
+    horizon = scenario.horizon
+    u = np.stack([g.random((horizon + 1, 3)) for g in episode_rngs(seed, thetas, np.asarray(episodes))])  # [E, T+1, 3]
+    policy = agent.begin(thetas)
+    state = reset(world, thetas)
+    n = len(thetas)
+    z = observe(world, state, u[:, 0, 0])
+    active = np.ones(n, dtype=bool)
+    no = np.zeros(n, dtype=bool)
+    yield StepBatch(0, active, z, np.full(n, -1), state.pos, state.rescued, np.zeros(n), no, no)
+    for k in range(horizon):
+        action = policy(z, state.rescued, u[:, k, 1])
+        state, reward, terminated = step(scenario, state, action, u[:, k, 2])
+        z = observe(world, state, u[:, k + 1, 0])
+        truncated = ~terminated if k + 1 == horizon else no
+        yield StepBatch(k + 1, active, z, action, state.pos, state.rescued, reward, terminated & active, truncated & active)
+        active = active & ~terminated
+        if not active.any():
+            return
+
+
+@dataclass(frozen=True)
+class Rollouts:
+    """Episodes in memory, padded to the longest: ``z`` [E, T+1] free-cell indices, ``actions`` [E, T],
+    ``pos``/``rescued``/``reward`` [E, T+1], ``length`` [E] (actions taken), ``terminated`` [E]."""
+
+    thetas: np.ndarray
+    z: np.ndarray
+    actions: np.ndarray
+    pos: np.ndarray
+    rescued: np.ndarray
+    reward: np.ndarray
+    length: np.ndarray
+    terminated: np.ndarray
+
+
+def simulate(scenario: Scenario, agent: Agent, thetas: np.ndarray, episodes: np.ndarray | None = None, seed: int = 0) -> Rollouts:
+    """Roll out episodes into arrays (no files). ``episodes`` defaults to 0..E-1."""
+    thetas = np.asarray(thetas, dtype=np.int64)
+    episodes = np.arange(len(thetas)) if episodes is None else np.asarray(episodes)
+    n, horizon = len(thetas), scenario.horizon
+    z = np.full((n, horizon + 1), -1, dtype=np.int64)
+    pos, rescued = z.copy(), z.copy()
+    reward = np.zeros((n, horizon + 1))
+    actions = np.full((n, horizon), -1, dtype=np.int64)
+    length = np.zeros(n, dtype=np.int64)
+    terminated = np.zeros(n, dtype=bool)
+    for b in rollout(scenario, agent, thetas, episodes, seed):
+        a = b.active
+        z[a, b.k], pos[a, b.k], rescued[a, b.k], reward[a, b.k] = b.z[a], b.pos[a], b.rescued[a], b.reward[a]
+        if b.k > 0:
+            actions[a, b.k - 1] = b.prev_action[a]
+            length[a] = b.k
+        terminated |= b.terminated
+    return Rollouts(thetas, z, actions, pos, rescued, reward, length, terminated)
+
+
+def recording_name(scenario: Scenario, agent: str, theta: int, episode: int, seed: int) -> str:
+    return f"{scenario.name}_{agent}_theta{theta:0{len(str(scenario.n_theta - 1))}d}_ep{episode:03d}_seed{seed}.mcap"
+
+
+def record(
+    scenario: Scenario,
+    agent: Agent,
+    thetas: list[int],
+    episodes_per_theta: int,
+    seed: int,
+    out: Path,
+    config: dict,
+    batch_size: int = 256,
+    flush_every_steps: int = 1,
+    progress=None,
+    step_period_ns: int = 100_000_000,
+) -> list[Path]:
+    """Record ``episodes_per_theta`` episodes of every θ in ``thetas`` into ``out``, one MCAP file
+    each, writing all episodes of a batch in lockstep. ``config`` (the resolved command config) goes
+    into each file's metadata. A KeyboardInterrupt finishes every open file as ``interrupted``.
+    ``progress(episodes_finished, steps)`` is called after every step. Returns the paths written."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    pairs = [(t, e) for t in thetas for e in range(episodes_per_theta)]
+    world = scenario.world
+    site_rc = [tuple(map(int, rc)) for rc in world.sites_rc]
+    rescued_rc = [[site_rc[j] for j in range(len(site_rc)) if m >> j & 1] for m in range(world.n_masks)]
+    cells_rc = world.cells_rc
+    created = _dt.datetime.now(_dt.timezone.utc)
+    t0 = int(created.timestamp() * 1e9)
+    paths: list[Path] = []
+    for lo in range(0, len(pairs), batch_size):
+        batch = pairs[lo: lo + batch_size]
+        thetas_b = np.array([t for t, _ in batch])
+        episodes_b = np.array([e for _, e in batch])
+        writers = []
+        try:
+            for t, e in batch:
+                meta = {
+                    "agent": agent.name, "eta": agent.eta, "seed": seed, "episode": e,
+                    "horizon": scenario.horizon, "created_at": created.isoformat(), "config": config,
+                    "scenario_origin": scenario.origin,
+                }
+                path = out / recording_name(scenario, agent.name, t, e, seed)
+                writers.append(RecordingWriter(path, scenario, meta, theta=t, flush_every_steps=flush_every_steps,
+                                               start_time_ns=t0))
+                paths.append(path)
+            for b in rollout(scenario, agent, thetas_b, episodes_b, seed):
+                log_time = t0 + b.k * step_period_ns
+                z_rc, pos_rc = cells_rc[b.z], cells_rc[b.pos]
+                for i in np.flatnonzero(b.active):
+                    w = writers[i]
+                    w.write_step(b.k, z_rc[i], None if b.k == 0 else b.prev_action[i], pos_rc[i],
+                                 rescued_rc[b.rescued[i]], b.reward[i], log_time)
+                    if b.terminated[i] or b.truncated[i]:
+                        w.close(topics.TERMINATED if b.terminated[i] else topics.TRUNCATED, log_time)
+                if progress is not None:
+                    progress(int((b.terminated | b.truncated).sum()), int(b.active.sum()))
+        finally:
+            for w in writers:
+                w.close(topics.INTERRUPTED)
+    return paths
