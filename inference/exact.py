@@ -48,12 +48,16 @@ class ExactMethod:
         t, p, d = np.meshgrid(np.arange(n_theta), np.arange(n_free), np.arange(4), indexing="ij")
         g[t, p, d, world.next_pos] = 1.0
         self._g = g.reshape(n_theta, n_free * 4, n_free)
-        # rescuing: entering p' with site bit b moves mass from mask m' ^ b to m' (when b ⊆ m')
-        masks = np.arange(n_masks)[None, :, None]
-        bit = world.site_bit[:, None, :]  # [Θ, 1, F]
-        self._has_bit = ((masks & bit) == bit)[:, None]  # [Θ, 1, M, F]
-        self._src = np.broadcast_to(masks ^ bit, (n_theta, n_masks, n_free))[:, None]  # [Θ, 1, M, F]
-        self._is_site = (bit != 0)[:, None]  # [Θ, 1, 1, F]
+        # rescuing: entering a site p_j whose injury exists under θ moves mass from mask m' ^ b_j to m'
+        self._sites = [int(f) for f in np.flatnonzero(world.site_bit.any(axis=0))]
+        masks = np.arange(n_masks)
+        self._site_rules = []
+        for f in self._sites:
+            bit = world.site_bit[:, f]  # [Θ], 0 where the site holds no injury under θ
+            b = int(bit.max())
+            keep = np.where(bit[:, None] == 0, True, (masks[None, :] & b) != 0)[:, None, :]  # [Θ, 1, M]
+            src = masks ^ b  # [M]
+            self._site_rules.append((f, (bit != 0)[:, None, None], keep, src))
         # (I) observation model, indexed by the observation: O[θ, z, p]
         self._obs = np.ascontiguousarray(world.obs_probs.transpose(0, 2, 1))
         self._term = world.terminal()[:, None]  # [Θ, 1, M, F]
@@ -68,8 +72,8 @@ class ExactMethod:
 
     def _normalise(self, alpha: np.ndarray, z: np.ndarray) -> tuple[ExactState, np.ndarray]:
         c = alpha.sum(axis=(2, 3))  # [Θ, R]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            alpha = np.where(c[:, :, None, None] > 0, alpha / c[:, :, None, None], 0.0)
+        with np.errstate(divide="ignore"):
+            alpha *= (1.0 / np.where(c > 0, c, np.inf))[:, :, None, None]
             ll = np.log(c).T  # [R, Θ]
         return ExactState(alpha, z), ll
 
@@ -79,15 +83,16 @@ class ExactMethod:
         w = np.where(self._term, 0.0, state.alpha)  # [Θ, R, M, F] paths that have not ended
         pi = self._pi[state.z].transpose(1, 0, 2, 3)  # [Θ, R, M, A]
         if action is None:
-            d = pi @ self._move  # [Θ, R, M, 4] direction probabilities, action marginalised
+            d = (pi.reshape(-1, pi.shape[-1]) @ self._move).reshape(pi.shape)  # [Θ, R, M, 4] directions, action marginalised
         else:
             pa = np.take_along_axis(pi, action[None, :, None, None], axis=3)  # [Θ, R, M, 1]
             d = pa * self._move[action][None, :, None, :]
         c = w[..., None] * d[:, :, :, None, :]  # [Θ, R, M, F, 4]
         moved = (c.reshape(n_theta, r * n_masks, n_free * 4) @ self._g).reshape(n_theta, r, n_masks, n_free)
-        src = np.take_along_axis(moved, np.broadcast_to(self._src, moved.shape), axis=2)
-        rescued = np.where(self._has_bit, moved + np.where(self._is_site, src, 0.0), 0.0)
-        alpha = rescued * self._obs[:, z_next][:, :, None, :]  # (I) O(z_{k+1} | p')
+        for f, has_injury, keep, src in self._site_rules:
+            col = moved[:, :, :, f]  # [Θ, R, M]
+            moved[:, :, :, f] = np.where(has_injury, np.where(keep, col + col[:, :, src], 0.0), col)
+        alpha = moved * self._obs[:, z_next][:, :, None, :]  # (I) O(z_{k+1} | p')
         return self._normalise(alpha, z_next)
 
     def action_probs(self, state: ExactState) -> np.ndarray:

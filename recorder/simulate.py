@@ -110,7 +110,7 @@ def record(
     out: Path,
     config: dict,
     batch_size: int = 256,
-    flush_every_steps: int = 1,
+    flush_every_steps: int = 4,
     progress=None,
     step_period_ns: int = 100_000_000,
 ) -> list[Path]:

@@ -24,8 +24,8 @@ class Config:
     """folder to write the .mcap files into"""
     eta: float | None = None
     """Boltzmann η of the simulated human (default: the scenario's human.eta)"""
-    flush_every_steps: int = 1
-    """flush a chunk to disk every N steps: a killed recorder loses at most N steps"""
+    flush_every_steps: int = 4
+    """flush a chunk to disk every N steps: a killed recorder loses at most the last N steps"""
 
     def __post_init__(self):
         if self.episodes < 1:

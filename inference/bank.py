@@ -1,0 +1,183 @@
+"""Model banks: the trained DRQN and predictor ensembles of one scenario, as a folder.
+
+A bank folder holds ``weights.safetensors`` (every tensor of both ensembles, prefixed ``drqn.`` and
+``predictor.``) and ``bank.json`` (scenario name and sha256, θ order, η, ξ, default likelihood,
+architecture, the resolved training config, seed, package version, final metrics, and the sha256 of
+the weights file). Loading checks all of it and fails with a :class:`BankError` that names the file
+and the field; nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from recorder import Scenario
+from recorder._version import __version__
+
+from .models import DRQN, Predictor
+
+WEIGHTS_FILE = "weights.safetensors"
+META_FILE = "bank.json"
+BANK_FORMAT = 1
+LIKELIHOODS = ("categorical", "paper")
+_REQUIRED = ("format", "scenario_name", "scenario_sha256", "thetas", "eta", "xi", "likelihood", "architecture",
+             "train_config", "seed", "version", "metrics", "weights_sha256")
+_ARCH = ("n_theta", "n_cells", "hidden", "head_hidden")
+
+
+class BankError(ValueError):
+    """A model bank is missing, malformed, corrupted or made for another scenario."""
+
+
+@dataclass(frozen=True)
+class Bank:
+    """A loaded model bank: both ensembles (in eval mode) and the metadata of ``bank.json``."""
+
+    path: Path
+    meta: dict[str, Any]
+    drqn: DRQN
+    predictor: Predictor
+
+    @property
+    def eta(self) -> float:
+        return float(self.meta["eta"])
+
+    @property
+    def xi(self) -> float:
+        return float(self.meta["xi"])
+
+    @property
+    def likelihood(self) -> str:
+        return str(self.meta["likelihood"])
+
+
+def theta_order(scenario: Scenario) -> list[dict[str, str]]:
+    """{label: option} of every configuration, in θ index order."""
+    return [scenario.theta_cells(t) for t in range(scenario.n_theta)]
+
+
+def build_models(architecture: dict[str, int], seed: int = 0) -> tuple[DRQN, Predictor]:
+    """Fresh ensembles of the given architecture (``n_theta``, ``n_cells``, ``hidden``, ``head_hidden``)."""
+    args = (architecture["n_theta"], architecture["n_cells"], architecture["hidden"], architecture["head_hidden"])
+    return DRQN(*args, seed=seed), Predictor(*args, seed=seed)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor, *, eta: float, xi: float,
+              likelihood: str, architecture: dict[str, int], train_config: dict, seed: int, metrics: dict) -> Path:
+    """Write a bank folder (weights, then metadata last, so a half-written bank fails to load)."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {f"drqn.{k}": v.detach().contiguous() for k, v in drqn.state_dict().items()}
+    tensors |= {f"predictor.{k}": v.detach().contiguous() for k, v in predictor.state_dict().items()}
+    weights = folder / WEIGHTS_FILE
+    save_file(tensors, str(weights), metadata={"scenario_sha256": scenario.sha256})
+    meta = {
+        "format": BANK_FORMAT,
+        "scenario_name": scenario.name,
+        "scenario_sha256": scenario.sha256,
+        "thetas": theta_order(scenario),
+        "eta": float(eta),
+        "xi": float(xi),
+        "likelihood": likelihood,
+        "architecture": architecture,
+        "train_config": train_config,
+        "seed": int(seed),
+        "version": __version__,
+        "metrics": metrics,
+        "weights_sha256": _sha256(weights),
+    }
+    tmp = folder / (META_FILE + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=1))
+    tmp.replace(folder / META_FILE)
+    return folder
+
+
+def shipped_bank(scenario_name: str) -> Path:
+    """Folder of the bank shipped for scenario ``scenario_name``; a :class:`BankError` if there is none."""
+    ref = resources.files("inference.banks") / scenario_name
+    if not (ref / META_FILE).is_file():
+        raise BankError(f"no model bank ships for scenario {scenario_name!r}; train one with "
+                        f"`percept train --scenario <file> --out <folder>` and pass it with --bank <folder>")
+    return Path(str(ref))
+
+
+def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
+    """Load the bank in ``folder`` (None: the one shipped for ``scenario``), checking that it was
+    trained for exactly ``scenario`` and that its files are intact."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    folder = shipped_bank(scenario.name) if folder is None else Path(folder)
+    meta_path, weights = folder / META_FILE, folder / WEIGHTS_FILE
+    if not meta_path.is_file():
+        raise BankError(f"{meta_path}: not found ({folder} is not a model bank folder)")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BankError(f"{meta_path}: not valid JSON ({e}); the file is truncated or corrupted") from None
+    if not isinstance(meta, dict):
+        raise BankError(f"{meta_path}: expected a JSON object")
+    for key in _REQUIRED:
+        if key not in meta:
+            raise BankError(f"{meta_path}: field {key!r} is missing")
+    if meta["format"] != BANK_FORMAT:
+        raise BankError(f"{meta_path}: field 'format' is {meta['format']!r}, this percept reads {BANK_FORMAT}")
+    if meta["scenario_sha256"] != scenario.sha256:
+        raise BankError(f"{meta_path}: field 'scenario_sha256' is {str(meta['scenario_sha256'])[:12]}… (scenario "
+                        f"{meta['scenario_name']!r}), but the recordings' scenario {scenario.name!r} is "
+                        f"{scenario.sha256[:12]}…: this bank was trained for another scenario; retrain with "
+                        f"`percept train`")
+    if meta["thetas"] != theta_order(scenario):
+        raise BankError(f"{meta_path}: field 'thetas' does not match the configuration order of {scenario.name!r}")
+    if meta["likelihood"] not in LIKELIHOODS:
+        raise BankError(f"{meta_path}: field 'likelihood' is {meta['likelihood']!r}, expected one of {LIKELIHOODS}")
+    arch = meta["architecture"]
+    if not isinstance(arch, dict) or any(not isinstance(arch.get(k), int) for k in _ARCH):
+        raise BankError(f"{meta_path}: field 'architecture' must hold integers {', '.join(_ARCH)}")
+    if arch["n_theta"] != scenario.n_theta or arch["n_cells"] != scenario.world.n_free:
+        raise BankError(f"{meta_path}: field 'architecture' has {arch['n_theta']} members over {arch['n_cells']} "
+                        f"cells; scenario {scenario.name!r} has {scenario.n_theta} and {scenario.world.n_free}")
+    if not weights.is_file():
+        raise BankError(f"{weights}: not found")
+    if _sha256(weights) != meta["weights_sha256"]:
+        raise BankError(f"{weights}: sha256 differs from field 'weights_sha256' of {meta_path}: the weights file is "
+                        f"truncated or corrupted")
+    try:
+        tensors = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise BankError(f"{weights}: cannot read safetensors ({e})") from None
+    drqn, predictor = build_models(arch)
+    for prefix, module in (("drqn.", drqn), ("predictor.", predictor)):
+        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+        expected = module.state_dict()
+        for name, ref in expected.items():
+            if name not in state:
+                raise BankError(f"{weights}: tensor {prefix + name!r} is missing")
+            if state[name].shape != ref.shape:
+                raise BankError(f"{weights}: tensor {prefix + name!r} has shape {tuple(state[name].shape)}, the "
+                                f"architecture in {meta_path} needs {tuple(ref.shape)}")
+        module.load_state_dict(state, strict=True)
+        module.eval()
+        module.requires_grad_(False)
+    return Bank(folder, meta, drqn, predictor)
+
+
+def read_torch_checkpoint(path: Path) -> dict:
+    """Load a training checkpoint without unpickling arbitrary objects."""
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any failure here means an unusable file
+        raise BankError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from None

@@ -1,0 +1,162 @@
+"""Batched ensembles of the paper's networks: one member per configuration θ, every parameter with a
+leading θ axis, so all configurations train and infer together (no Python loop over θ).
+
+- :class:`DRQN`: the behaviour model (II), a recurrent Q-network Q_θ(h_k, ·) over the observation
+  history h_k = Z_0:k (eq. 8-9 turn it into π_θ = softmax(η Q_θ)).
+- :class:`Predictor`: the prediction model (I), an LSTM F_θ(Z_0:r-1, a_r-1) with three heads: the
+  expected next observation (row, col) of eq. (11) (``paper`` likelihood, eq. 12), a softmax over free
+  cells (``categorical`` likelihood, cross-entropy), and the probability that the episode ends at the
+  current step.
+
+Inputs are free-cell indices (see :class:`~recorder.scenario.World`). Tensors are member-major:
+``[Θ, B, T, ...]``. Recurrent state is passed explicitly: ``forward(z, state) -> (out, state)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+N_ACTIONS = 4
+NO_ACTION = N_ACTIONS  # the action slot of z_0's prediction (no action led to it)
+
+LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [Θ, B, H]
+
+
+def _uniform(generator: torch.Generator, shape: tuple[int, ...], bound: float) -> nn.Parameter:
+    return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
+
+
+class EnsembleLSTM(nn.Module):
+    """Θ independent single-layer LSTMs over a discrete input in 0..n_inputs-1.
+
+    The input's one-hot product with W_ih is an embedding lookup, done for the whole sequence at
+    once; the recurrence is one ``baddbmm`` per step over weights [Θ, H, 4H]. Gate order (i, f, g, o)
+    as in :class:`torch.nn.LSTM`.
+    """
+
+    def __init__(self, n_members: int, n_inputs: int, hidden: int, generator: torch.Generator):
+        super().__init__()
+        bound = 1.0 / math.sqrt(hidden)
+        self.hidden = hidden
+        self.w_x = _uniform(generator, (n_members, n_inputs, 4 * hidden), bound)  # W_ih^T rows
+        self.w_h = _uniform(generator, (n_members, hidden, 4 * hidden), bound)  # W_hh^T
+        bias = _uniform(generator, (n_members, 1, 4 * hidden), bound)
+        with torch.no_grad():
+            bias[..., hidden: 2 * hidden] += 1.0  # forget gate starts open
+        self.bias = bias
+
+    def initial_state(self, batch: int) -> LSTMState:
+        zeros = torch.zeros(self.w_h.shape[0], batch, self.hidden)
+        return zeros, zeros.clone()
+
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T] long; returns (hidden outputs [Θ, B, T, H], final state)."""
+        n, b, t = z.shape
+        h, c = self.initial_state(b) if state is None else state
+        members = torch.arange(n)[:, None, None]
+        gx = self.w_x[members, z] + self.bias[:, :, None]  # [Θ, B, T, 4H]
+        hd = self.hidden
+        outs = []
+        for k in range(t):
+            g = torch.baddbmm(gx[:, :, k], h, self.w_h)  # [Θ, B, 4H]
+            s = torch.sigmoid(g)
+            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
+            h = s[..., 3 * hd:] * torch.tanh(c)
+            outs.append(h)
+        return torch.stack(outs, dim=2), (h, c)
+
+
+class EnsembleLinear(nn.Module):
+    """Θ independent affine maps: x [Θ, ..., in] -> [Θ, ..., out]."""
+
+    def __init__(self, n_members: int, n_in: int, n_out: int, generator: torch.Generator):
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)
+        self.weight = _uniform(generator, (n_members, n_in, n_out), bound)
+        self.bias = _uniform(generator, (n_members, 1, n_out), bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        flat = x.reshape(shape[0], -1, shape[-1])  # [Θ, N, in]
+        return torch.baddbmm(self.bias, flat, self.weight).reshape(*shape[:-1], -1)
+
+
+class DRQN(nn.Module):
+    """Behaviour model (II): Q_θ(h_k, a) from the observation history, for every member θ."""
+
+    def __init__(self, n_members: int, n_cells: int, hidden: int = 64, head_hidden: int = 64, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        self.lstm = EnsembleLSTM(n_members, n_cells, hidden, g)
+        self.fc = EnsembleLinear(n_members, hidden, head_hidden, g)
+        self.q = EnsembleLinear(n_members, head_hidden, N_ACTIONS, g)
+
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T] free-cell indices; returns (Q [Θ, B, T, A], state)."""
+        h, state = self.lstm(z, state)
+        return self.q(torch.relu(self.fc(h))), state
+
+
+class Predictor(nn.Module):
+    """Prediction model (I): F_θ(Z_0:r-1, a_r-1) for every member θ.
+
+    The LSTM summarises the observations only (actions are unobserved at inference); the action enters
+    the heads, so the prediction for every candidate action comes from one summary.
+    """
+
+    def __init__(self, n_members: int, n_cells: int, hidden: int = 64, head_hidden: int = 64, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed + 1)
+        self.lstm = EnsembleLSTM(n_members, n_cells, hidden, g)
+        self.fc = EnsembleLinear(n_members, hidden, head_hidden, g)
+        self.action_embedding = _uniform(g, (n_members, N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
+        self.categorical = EnsembleLinear(n_members, head_hidden, n_cells, g)
+        self.mean = EnsembleLinear(n_members, head_hidden, 2, g)
+        self.end = EnsembleLinear(n_members, hidden, 1, g)
+
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
+        return self.lstm(z, state)
+
+    def initial_summary(self, batch: int) -> torch.Tensor:
+        """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
+        return torch.zeros(self.fc.weight.shape[0], batch, 1, self.lstm.hidden)
+
+    def _features(self, h: torch.Tensor, actions: torch.Tensor | None) -> torch.Tensor:
+        base = self.fc(h)  # [Θ, B, T, D]
+        if actions is None:  # every action slot: [Θ, B, T, A+1, D]
+            emb = self.action_embedding[:, None, None]
+            return torch.relu(base[..., None, :] + emb)
+        n = h.shape[0]
+        emb = self.action_embedding[torch.arange(n)[:, None, None], actions]  # [Θ, B, T, D]
+        return torch.relu(base + emb)
+
+    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Predictions of z_{k+1} from summaries h [Θ, B, T, H] and a_k: ``actions`` [Θ, B, T] long
+        (NO_ACTION for z_0), or None for every slot (adds an axis of A+1 before the last).
+        Returns (categorical logits [..., F], expected (row, col) [..., 2])."""
+        x = self._features(h, actions)
+        return self.categorical(x), self.mean(x)
+
+    def end_logit(self, h: torch.Tensor) -> torch.Tensor:
+        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
+        return self.end(h)[..., 0]
+
+
+def take_members(module: nn.Module, index: torch.Tensor) -> nn.Module:
+    """A copy of an ensemble ``module`` whose members are ``module``'s members ``index`` [E] (repeats
+    allowed): every parameter is gathered along its leading θ axis."""
+    import copy
+
+    out = copy.deepcopy(module)
+    with torch.no_grad():
+        for name, p in out.named_parameters():
+            parent = out
+            *path, leaf = name.split(".")
+            for part in path:
+                parent = getattr(parent, part)
+            setattr(parent, leaf, nn.Parameter(dict(module.named_parameters())[name][index].clone(), requires_grad=False))
+    return out

@@ -1,0 +1,54 @@
+"""Log recordings to rerun without inference: the maze, the observed and (where recorded) true
+positions, the actions and the rewards, each recording in its own tab on one ``step`` timeline.
+Without ``--rrd`` or ``--connect`` it spawns a viewer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HELP = "show recordings (maze, positions, actions, rewards) in rerun"
+
+
+@dataclass(frozen=True)
+class Config:
+    recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
+    """recording files and folders (searched for *.mcap)"""
+    rrd: Path | None = None
+    """save to this .rrd file instead of opening a viewer"""
+    connect: str | None = None
+    """send to a running viewer instead, e.g. rerun+http://127.0.0.1:9876/proxy"""
+
+    def __post_init__(self):
+        if not self.recordings:
+            raise ValueError("give at least one recording file or folder")
+
+
+def run(config: Config) -> int:
+    from tqdm import tqdm
+
+    from analysis.timeline import _log_episode_static, blueprint, open_stream
+    from recorder import find_recordings, read
+
+    from ..cli import CommandError
+
+    paths = find_recordings(config.recordings)
+    if not paths:
+        raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
+    episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=len(paths) < 10)]
+    names = _unique_names(paths)
+    spawn = config.rrd is None and config.connect is None
+    rec = open_stream("percept_view", config.rrd, spawn, config.connect,
+                      default_blueprint=blueprint(names, with_posterior=False))
+    for name, episode in zip(names, tqdm(episodes, desc="rerun", unit="recording", disable=len(paths) < 10)):
+        _log_episode_static(rec, name, episode)
+    rec.flush()
+    where = f"to {config.rrd} (open with: rerun {config.rrd})" if config.rrd else "to the viewer"
+    print(f"logged {len(episodes)} recording(s) {where}")
+    return 0
+
+
+def _unique_names(paths: list[Path]) -> list[str]:
+    """File stems, with the parent folder prefixed where two stems collide."""
+    stems = [p.stem for p in paths]
+    return [f"{p.parent.name}/{p.stem}" if stems.count(p.stem) > 1 else p.stem for p in paths]

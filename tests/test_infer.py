@@ -1,0 +1,163 @@
+"""The inference engine with the exact filter: invariants, ground-truth blindness, errors, outputs."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from analysis import results as R
+from inference import Cells, ExactMethod, OnlineFilter, run_batch
+from percept.cli import main
+from recorder import RecordingError, parse_scenario, read, topics
+
+
+def strip_ground_truth(src: Path, dst: Path) -> None:
+    """Copy an MCAP file without its /ground_truth/* channels."""
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        w = Writer(g)
+        w.start()
+        for m in reader.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        for a in reader.iter_attachments():
+            w.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
+        ids = {}
+        for cid, ch in summary.channels.items():
+            if ch.topic.startswith(topics.GT_PREFIX):
+                continue
+            sc = summary.schemas[ch.schema_id]
+            ids[cid] = w.register_channel(ch.topic, ch.message_encoding, w.register_schema(sc.name, sc.encoding, sc.data))
+        for _, ch, msg in reader.iter_messages():
+            if ch.id in ids:
+                w.add_message(ids[ch.id], msg.log_time, msg.data, msg.publish_time)
+        w.finish()
+
+
+def test_posterior_never_reads_ground_truth(tmp_path, rescue_recordings):
+    """Stripping /ground_truth/* from a recording gives the identical posterior."""
+    src = rescue_recordings[13]
+    dst = tmp_path / "stripped.mcap"
+    strip_ground_truth(src, dst)
+    stripped = read(dst)
+    assert stripped.ground_truth is None
+    full = read(src)
+    method = ExactMethod(full.scenario)
+    a, b = run_batch(method, [full, stripped])
+    assert np.array_equal(a.posterior, b.posterior)
+    assert np.array_equal(a.action_probs, b.action_probs)
+
+
+def test_hand_computed_posterior():
+    """S next to an uncertain cell: z_0 = S gives P(θ) ∝ (p_correct, 1); z_0 on the cell rules out the wall."""
+    s = parse_scenario('name = "h"\ngrid = "S1H"\n[cells.1]\noptions = ["empty", "wall"]\n[observation]\np_correct = 0.9\n')
+    post = OnlineFilter(ExactMethod(s)).update((0, 0)).posterior
+    assert np.allclose(post, [0.9 / 1.9, 1 / 1.9])
+    post = OnlineFilter(ExactMethod(s)).update((0, 1)).posterior
+    assert np.allclose(post, [1.0, 0.0])
+
+
+def test_invariants_and_batch_equals_loop(rescue, rescue_recordings):
+    """Posteriors sum to 1, marginals are sums of the posterior, batch = per-recording loop = online."""
+    eps = [read(p) for p in rescue_recordings[:8]]
+    method = ExactMethod(rescue)
+    batch = run_batch(method, eps)
+    cells = Cells.of(rescue)
+    for ep, tr in zip(eps, batch):
+        assert np.allclose(tr.posterior.sum(axis=1), 1.0)
+        assert np.allclose(tr.action_probs.sum(axis=1), 1.0)
+        m = tr.marginals
+        col = 0
+        for j, (label, options) in enumerate(rescue.cells):
+            assert np.allclose(m[:, col: col + len(options)].sum(axis=1), 1.0)
+            for o in range(len(options)):
+                assert np.allclose(m[:, col + o], tr.posterior[:, rescue.digits_table[:, j] == o].sum(axis=1))
+            col += len(options)
+        single = run_batch(method, [ep])[0]
+        assert np.allclose(single.posterior, tr.posterior, atol=1e-12)
+        online = OnlineFilter(method)
+        for k, z in enumerate(ep.observations):
+            step = online.update(tuple(z))
+            if k < ep.n_steps:
+                assert np.allclose(step.posterior, tr.posterior[k], atol=1e-12)
+                assert np.allclose(step.action_probs, tr.action_probs[k], atol=1e-12)
+        assert cells.columns[0] == "cell1_empty"
+
+
+def test_true_theta_probability_rises_on_planner_episodes(rescue, rescue_recordings):
+    """On average over configurations the true θ gains probability as the episode goes on."""
+    traces = run_batch(ExactMethod(rescue), [read(p) for p in rescue_recordings])
+    p_true = np.array([[t.posterior[min(k, len(t.posterior) - 1), t.episode.ground_truth.theta] for k in (0, 10, 100)]
+                       for t in traces])
+    means = p_true.mean(axis=0)
+    assert means[0] < means[1] < means[2]
+    assert means[2] > 0.5
+
+
+def test_bad_observations_are_clear_errors(rescue, rescue_recordings, tmp_path):
+    """Off the grid, inside a wall, impossible under every θ, another scenario: errors naming file and step."""
+    ep = read(rescue_recordings[0])
+    method = ExactMethod(rescue)
+    obs = ep.observations.copy()
+    obs[3] = (-1, 2)
+    with pytest.raises(RecordingError, match=r"at step 3: \(-1, 2\) is off the 10x10 grid"):
+        run_batch(method, [replace(ep, observations=obs)])
+    wall = tuple(np.argwhere(rescue.world.index_of < 0)[0])
+    obs = ep.observations.copy()
+    obs[4] = wall
+    with pytest.raises(RecordingError, match=r"at step 4: .* is inside a wall"):
+        run_batch(method, [replace(ep, observations=obs)])
+    obs = ep.observations.copy()
+    far = rescue.world.cells_rc[np.abs(rescue.world.cells_rc - obs[5]).sum(axis=1).argmax()]
+    obs[6] = far  # a jump no dynamics allow
+    with pytest.raises(RecordingError, match=r"step 6: observation .* is impossible under every configuration"):
+        run_batch(method, [replace(ep, observations=obs)])
+    other = parse_scenario(rescue.source.replace('name = "rescue"', 'name = "other"'))
+    with pytest.raises(RecordingError, match="recording is of scenario 'rescue'"):
+        run_batch(ExactMethod(other), [ep])
+
+
+def test_infer_command_writes_parquet_and_rrd(tmp_path, rescue, rescue_recordings, capsys):
+    """`percept infer` writes one row per (recording, step) with the documented columns, and a
+    rerun timeline whose entities hold what was logged."""
+    import rerun as rr
+
+    rr.set_strict_mode(True)
+    files = rescue_recordings[:4]
+    out, rrd = tmp_path / "res.parquet", tmp_path / "replay.rrd"
+    assert main(["infer", *map(str, files), "--method", "exact", "--out", str(out), "--rrd", str(rrd)]) == 0
+    df = pl.read_parquet(out)
+    eps = [read(f) for f in files]
+    assert df.height == sum(e.n_steps + 1 for e in eps)
+    for col in (R.RECORDING, R.SCENARIO, R.AGENT, R.METHOD, R.STEP, R.THETA_TRUE, R.P_TRUE, R.THETA_MAP,
+                R.ENTROPY, R.POSTERIOR, R.ACTION_PROBS, "cell1_empty", "cell5_injury", R.cell_p_true_column("3")):
+        assert col in df.columns, col
+    assert df.schema[R.POSTERIOR] == pl.Array(pl.Float64, 32)
+    first = df.filter(pl.col(R.RECORDING) == str(files[1])).sort(R.STEP)
+    trace = run_batch(ExactMethod(rescue), [eps[1]])[0]
+    assert np.allclose(np.stack(first[R.POSTERIOR].to_numpy()), trace.posterior)
+    assert (first[R.THETA_TRUE] == eps[1].ground_truth.theta).all()
+    assert np.allclose(first[R.P_TRUE].to_numpy(), trace.posterior[:, eps[1].ground_truth.theta])
+
+    chunks = rr.chunk.RrdReader(rrd).stream().to_chunks()
+    name = files[1].stem
+    by_path = {}
+    for c in chunks:
+        by_path.setdefault(c.entity_path, []).append(c)
+    root = f"/recordings/{name}"
+    for sub in ("maze/grid", "maze/observed", "maze/true", "maze/cells", "posterior", "p_true", "entropy",
+                "marginals/cell1/wall", "marginals/cell5/injury"):
+        assert f"{root}/{sub}" in by_path, sub
+    bars = [c.to_record_batch() for c in by_path[f"{root}/posterior"] if not c.is_static]
+    steps = sorted(s for b in bars for s in b.column("step").to_pylist())
+    assert steps == list(range(eps[1].n_steps + 1))
+    values = {s: v for b in bars for s, v in zip(b.column("step").to_pylist(), b.column("BarChart:values").to_pylist())}
+    assert values[5][0]["shape"] == [32]
+    assert np.allclose(values[5][0]["buffer"], trace.posterior[5])
+    series = [c.to_record_batch() for c in by_path[f"{root}/p_true"] if not c.is_static]
+    logged = np.concatenate([np.array(b.column("Scalars:scalars").to_pylist()).ravel() for b in series])
+    assert np.allclose(logged, trace.posterior[:, eps[1].ground_truth.theta])

@@ -1,0 +1,97 @@
+"""Scenario parsing, validation and configuration indexing."""
+
+import pytest
+
+from recorder import ScenarioError, load_scenario, parse_scenario, shipped_scenarios
+
+
+BASE = """
+name = "t"
+grid = '''
+#####
+#S1H#
+#####
+'''
+[cells.1]
+options = ["empty", "wall"]
+"""
+
+
+def test_shipped_rescue_has_32_configurations(rescue):
+    """The default scenario has five uncertain cells: 1-4 empty or wall, 5 empty or injury."""
+    assert "rescue" in shipped_scenarios()
+    assert rescue.n_theta == 32
+    assert [opts for _, opts in rescue.cells] == [("empty", "wall")] * 4 + [("empty", "injury")]
+
+
+def test_theta_index_is_mixed_radix_lowest_label_least_significant(rescue, tiny):
+    """θ = Σ option_i · 2^(i-1) for binary cells; mixed radix for a three-option cell."""
+    assert rescue.theta_cells(0) == {str(i): "empty" for i in range(1, 5)} | {"5": "empty"}
+    assert rescue.theta_cells(1)["1"] == "wall" and rescue.theta_cells(1)["2"] == "empty"
+    assert rescue.theta_cells(16) == {"1": "empty", "2": "empty", "3": "empty", "4": "empty", "5": "injury"}
+    assert rescue.theta_of_cells({"1": "empty", "2": "wall", "3": "empty", "4": "wall", "5": "injury"}) == 2 + 8 + 16
+    # tiny: cell 1 has 3 options (least significant), cell 2 has 2
+    assert tiny.n_theta == 6
+    assert tiny.theta_digits(5) == (2, 1)
+    assert [tiny.theta_index(tiny.theta_digits(t)) for t in range(6)] == list(range(6))
+
+
+def test_path_and_name_give_the_same_scenario(tmp_path, rescue):
+    """--scenario takes a shipped name or a path; the hash ignores comments and formatting."""
+    p = tmp_path / "copy.toml"
+    p.write_text("# a comment\n" + rescue.source)
+    assert load_scenario(p).sha256 == rescue.sha256
+    assert load_scenario(str(p)).name == "rescue"
+
+
+def test_defaults_fill_missing_tables():
+    """Only name, grid and the cells are required; the rest takes the documented defaults."""
+    s = parse_scenario(BASE)
+    assert (s.p_intended, s.p_correct, s.horizon, s.eta, s.gamma) == (0.9, 0.9, 100, 10.0, 0.95)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace("#S1H#", "#S1H?"), "grid line 2 '#S1H?': unknown character '?'"),
+    (lambda t: t.replace("#S1H#", "#S1H##"), "grid line 2 '#S1H##': has 6 columns"),
+    (lambda t: t.replace("#S1H#", "#.1H#"), "grid: has no start cell"),
+    (lambda t: t.replace("#S1H#", "#S12#"), "grid cell 2: has no [cells.2] table"),
+    (lambda t: t + '[cells.7]\noptions = ["empty", "wall"]\n', "[cells.7]: has no digit '7'"),
+    (lambda t: t.replace('["empty", "wall"]', '["empty"]'), "cells.1.options: needs two or more options"),
+    (lambda t: t.replace('["empty", "wall"]', '["empty", "lava"]'), "cells.1.options: unknown option 'lava'"),
+    (lambda t: t + "[dynamics]\np_intended = 1.5\n", "dynamics.p_intended: must lie in [0, 1]"),
+    (lambda t: t + "[observation]\np_correct = -0.1\n", "observation.p_correct: must lie in [0, 1]"),
+    (lambda t: t + "[episode]\nhorizon = 0\n", "episode.horizon: must be an integer of at least 1"),
+    (lambda t: t + "[dynamics]\np_intendd = 0.5\n", "dynamics.p_intendd: unknown key"),
+    (lambda t: t.replace("#S1H#", "#S1.#"), "has no injury"),
+    (lambda t: t.replace('name = "t"', 'name = "t"\ngrid2 = 1'), "grid2: unknown key"),
+    (lambda t: t + "[reward\n", "not valid TOML"),
+])
+def test_bad_scenarios_name_the_file_and_field(edit, message):
+    """Every malformed scenario fails with a message naming the file and the field or grid line."""
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(edit(BASE), origin="bad.toml")
+    assert str(e.value).startswith("bad.toml: ")
+    assert message in str(e.value)
+
+
+def test_missing_scenario_lists_the_shipped_ones():
+    """An unknown scenario name says which ones ship."""
+    with pytest.raises(ScenarioError, match="rescue"):
+        load_scenario("no-such-maze")
+
+
+def test_tiny_world_tables(tiny):
+    """Moves into walls, off the grid or into a θ-wall stay put; observations are normalised."""
+    w = tiny.world
+    import numpy as np
+
+    assert np.allclose(w.obs_probs.sum(axis=2), 1.0)
+    assert np.allclose(w.move_probs.sum(axis=1), 1.0)
+    start = w.start
+    up, right = 0, 3
+    assert (w.next_pos[:, start, up] == start).all()  # off the grid
+    cell1 = w.index_of[0, 1]
+    wall_theta = [t for t in range(tiny.n_theta) if tiny.theta_cells(t)["1"] == "wall"]
+    open_theta = [t for t in range(tiny.n_theta) if tiny.theta_cells(t)["1"] != "wall"]
+    assert (w.next_pos[wall_theta, start, right] == start).all()
+    assert (w.next_pos[open_theta, start, right] == cell1).all()
