@@ -64,7 +64,7 @@ def main() -> None:
             rec.flush()
         ms, eng = np.array(total_s) * 1e3, np.array(engine_s) * 1e3
         print(f"{name:>8}: update+log median {np.median(ms):.2f} ms, p95 {np.percentile(ms, 95):.2f} ms, "
-              f"max {ms.max():.2f} ms (engine alone: median {np.median(eng):.2f} ms, p95 {np.percentile(eng, 95):.2f} ms) "
+              f"max {ms.max():.2f} ms, {(ms > 50).sum()} over 50 ms (engine alone: median {np.median(eng):.2f} ms, p95 {np.percentile(eng, 95):.2f} ms) "
               f"over {len(ms)} steps; budget 50 ms")
 
 

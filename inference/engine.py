@@ -143,38 +143,49 @@ def run_batch(
     episodes: Sequence[Episode],
     prior: np.ndarray | None = None,
     use_actions: bool = False,
+    block_size: int = 32,
 ) -> list[Trace]:
     """Replay ``episodes`` through ``method`` together, vectorised over recordings, configurations and
-    actions. Recordings of different lengths run in one batch: they are ordered by length so the
-    ones still running form a prefix. ``use_actions`` conditions on recorded actions where a
-    recording has them. Returns one :class:`Trace` per episode, in input order."""
+    actions. Recordings are ordered by length and replayed in blocks of ``block_size`` (a block's
+    arrays stay in cache); within a block the recordings still running form a prefix. ``use_actions``
+    conditions on recorded actions where a recording has them. Returns one :class:`Trace` per episode,
+    in input order."""
     scenario = method.scenario
-    n_theta = scenario.n_theta
     for ep in episodes:
         if ep.scenario.sha256 != scenario.sha256:
             raise RecordingError(f"{ep.path}: recording is of scenario {ep.scenario.name!r} "
                                  f"({ep.scenario.sha256[:12]}…), the method models {scenario.name!r} "
                                  f"({scenario.sha256[:12]}…)")
-    if not episodes:
-        return []
-    log_prior = _prior(prior, n_theta)
+    if use_actions:
+        missing = [ep for ep in episodes if ep.actions is None]
+        if missing and len(missing) < len(episodes):
+            raise RecordingError(f"{missing[0].path}: --use-actions, but this recording has no {topics.ACTION} "
+                                 f"messages (others in the batch do)")
+        use_actions = not missing
+    log_prior = _prior(prior, scenario.n_theta)
     order = np.argsort([-ep.n_steps for ep in episodes], kind="stable")
-    eps = [episodes[i] for i in order]
+    cells = Cells.of(scenario)
+    traces: list[Trace | None] = [None] * len(episodes)
+    for lo in range(0, len(order), max(1, block_size)):
+        rows = order[lo: lo + block_size]
+        for i, trace in zip(rows, _run_sorted(method, [episodes[i] for i in rows], log_prior, use_actions, cells)):
+            traces[i] = trace
+    return traces  # type: ignore[return-value]
+
+
+def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_actions: bool, cells: Cells) -> list[Trace]:
+    """Replay episodes sorted by decreasing length, all at once."""
+    scenario = method.scenario
+    n_theta = scenario.n_theta
     n = len(eps)
     lengths = np.array([ep.n_steps for ep in eps])
     t_max = int(lengths.max())
     z = np.zeros((n, t_max + 1), dtype=np.int64)
     acts = np.full((n, max(t_max, 1)), -1, dtype=np.int64)
-    has_actions = np.zeros(n, dtype=bool)
     for i, ep in enumerate(eps):
         z[i, : ep.n_steps + 1] = observation_indices(ep, scenario)
-        if use_actions and ep.actions is not None:
+        if use_actions:
             acts[i, : ep.n_steps] = ep.actions
-            has_actions[i] = True
-    if use_actions and has_actions.any() and not has_actions.all():
-        raise RecordingError(f"{eps[int(np.flatnonzero(~has_actions)[0])].path}: --use-actions, but this recording has "
-                             f"no {topics.ACTION} messages (others in the batch do)")
-    use_actions = use_actions and bool(has_actions.all())
     ended = np.array([ep.end_reason for ep in eps], dtype=object)
 
     logpost = np.full((n, t_max + 1, n_theta), -np.inf)
@@ -183,7 +194,7 @@ def run_batch(
 
     state, ll = method.start(z[:, 0])
     cum = log_prior + ll  # [R, Θ] unnormalised log posterior
-    cum = _apply_end(method, state, cum, lengths == 0, ended, slice(0, n))
+    cum = _apply_end(method, state, cum, lengths == 0, ended)
     _store(0, slice(0, n), cum, logpost, log_evidence, act_theta, method.action_probs(state), eps)
     for k in range(1, t_max + 1):
         live = int((lengths >= k).sum())
@@ -192,20 +203,19 @@ def run_batch(
             cum = cum[:live]
         state, ll = method.step(state, z[:live, k], acts[:live, k - 1] if use_actions else None)
         cum = cum + ll
-        cum = _apply_end(method, state, cum, lengths[:live] == k, ended[:live], slice(0, live))
+        cum = _apply_end(method, state, cum, lengths[:live] == k, ended[:live])
         _store(k, slice(0, live), cum, logpost, log_evidence, act_theta, method.action_probs(state), eps)
 
-    cells = Cells.of(scenario)
-    traces: list[Trace | None] = [None] * n
+    traces = []
     for i, ep in enumerate(eps):
         t = ep.n_steps + 1
         post = np.exp(logpost[i, :t])
         p_act = np.einsum("kt,kta->ka", post, act_theta[i, :t])
-        traces[order[i]] = Trace(ep, method.name, post, log_evidence[i, :t], p_act, act_theta[i, :t], cells)
-    return traces  # type: ignore[return-value]
+        traces.append(Trace(ep, method.name, post, log_evidence[i, :t], p_act, act_theta[i, :t], cells))
+    return traces
 
 
-def _apply_end(method, state, cum, ends_now, reasons, rows) -> np.ndarray:
+def _apply_end(method, state, cum, ends_now, reasons) -> np.ndarray:
     """Condition the recordings that end at this step on how they ended (``terminated`` or the
     horizon); a cut-off or interrupted recording says nothing about its end."""
     known = ends_now & np.isin(reasons, (topics.TERMINATED, topics.TRUNCATED))

@@ -42,12 +42,12 @@ class ExactMethod:
         self._n = (n_theta, n_masks, n_free)
         # (II) behaviour model, per observed cell: π[z, θ, m, a]
         self._pi = np.ascontiguousarray(boltzmann(planner_q(scenario), self.eta).transpose(2, 0, 1, 3))
-        self._move = world.move_probs  # [A, 4]
-        # position transition per θ: G[θ, p*4 + d, p'] = [next_pos(θ, p, d) = p']
+        # position transition per θ and action, the move noise folded in:
+        # T[θ, p, a, p'] = Σ_d P(d | a) [next_pos(θ, p, d) = p']
         g = np.zeros((n_theta, n_free, 4, n_free))
         t, p, d = np.meshgrid(np.arange(n_theta), np.arange(n_free), np.arange(4), indexing="ij")
         g[t, p, d, world.next_pos] = 1.0
-        self._g = g.reshape(n_theta, n_free * 4, n_free)
+        self._trans = np.einsum("ad,tpdq->tpaq", world.move_probs, g).reshape(n_theta, n_free, 4 * n_free)
         # rescuing: entering a site p_j whose injury exists under θ moves mass from mask m' ^ b_j to m'
         self._sites = [int(f) for f in np.flatnonzero(world.site_bit.any(axis=0))]
         masks = np.arange(n_masks)
@@ -81,14 +81,11 @@ class ExactMethod:
         n_theta, n_masks, n_free = self._n
         r = len(z_next)
         w = np.where(self._term, 0.0, state.alpha)  # [Θ, R, M, F] paths that have not ended
-        pi = self._pi[state.z].transpose(1, 0, 2, 3)  # [Θ, R, M, A]
-        if action is None:
-            d = (pi.reshape(-1, pi.shape[-1]) @ self._move).reshape(pi.shape)  # [Θ, R, M, 4] directions, action marginalised
-        else:
-            pa = np.take_along_axis(pi, action[None, :, None, None], axis=3)  # [Θ, R, M, 1]
-            d = pa * self._move[action][None, :, None, :]
-        c = w[..., None] * d[:, :, :, None, :]  # [Θ, R, M, F, 4]
-        moved = (c.reshape(n_theta, r * n_masks, n_free * 4) @ self._g).reshape(n_theta, r, n_masks, n_free)
+        pi = self._pi[state.z].transpose(1, 0, 2, 3)  # [Θ, R, M, A] (II) behaviour model
+        if action is not None:
+            pi = pi * (np.arange(pi.shape[-1]) == action[None, :, None, None])  # the recorded a_k only
+        moved = (w.reshape(n_theta, r * n_masks, n_free) @ self._trans).reshape(n_theta, r * n_masks, 4, n_free)
+        moved = np.einsum("tiaf,tia->tif", moved, pi.reshape(n_theta, r * n_masks, 4)).reshape(w.shape)
         for f, has_injury, keep, src in self._site_rules:
             col = moved[:, :, :, f]  # [Θ, R, M]
             moved[:, :, :, f] = np.where(has_injury, np.where(keep, col + col[:, :, src], 0.0), col)

@@ -22,8 +22,6 @@ import os
 import re
 import signal
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -31,6 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from . import topics
+from ._signals import signals_deferred
 from .recording import RecordingWriter
 from .scenario import Scenario
 from .sim import episode_rngs, observe, reset, step
@@ -58,7 +57,7 @@ HELP_LINES = (
     "  q                   quit (everything so far is saved)",
     "  ?                   this help",
     "",
-    "Press any key to go back.",
+    "Press any key to go back (q quits).",
 )
 KEYS_LINE = "arrows/WASD move  n next episode  q quit  ? help"
 _MIN_COLS = 44
@@ -383,20 +382,6 @@ class Screen:
 
 def _raise_hangup(signum, frame):
     raise Hangup
-
-
-_DEFERRED = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
-
-
-@contextmanager
-def signals_deferred() -> Iterator[None]:
-    """Hold SIGINT, SIGTERM and SIGHUP back while a step is written, so an interrupt never lands in
-    the middle of a record; they are delivered on leaving."""
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, _DEFERRED)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def play(session: Session) -> str:

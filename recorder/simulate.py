@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import topics
+from ._signals import signals_deferred
 from .agents import Agent
 from .recording import RecordingWriter
 from .scenario import Scenario
@@ -147,15 +148,17 @@ def record(
             for b in rollout(scenario, agent, thetas_b, episodes_b, seed):
                 log_time = t0 + b.k * step_period_ns
                 z_rc, pos_rc = cells_rc[b.z], cells_rc[b.pos]
-                for i in np.flatnonzero(b.active):
-                    w = writers[i]
-                    w.write_step(b.k, z_rc[i], None if b.k == 0 else b.prev_action[i], pos_rc[i],
-                                 rescued_rc[b.rescued[i]], b.reward[i], log_time)
-                    if b.terminated[i] or b.truncated[i]:
-                        w.close(topics.TERMINATED if b.terminated[i] else topics.TRUNCATED, log_time)
+                with signals_deferred():  # an interrupt lands between steps, never inside a record
+                    for i in np.flatnonzero(b.active):
+                        w = writers[i]
+                        w.write_step(b.k, z_rc[i], None if b.k == 0 else b.prev_action[i], pos_rc[i],
+                                     rescued_rc[b.rescued[i]], b.reward[i], log_time)
+                        if b.terminated[i] or b.truncated[i]:
+                            w.close(topics.TERMINATED if b.terminated[i] else topics.TRUNCATED, log_time)
                 if progress is not None:
                     progress(int((b.terminated | b.truncated).sum()), int(b.active.sum()))
         finally:
-            for w in writers:
-                w.close(topics.INTERRUPTED)
+            with signals_deferred():
+                for w in writers:
+                    w.close(topics.INTERRUPTED)
     return paths

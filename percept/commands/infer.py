@@ -120,6 +120,7 @@ def run(config: Config) -> int:
         with tqdm(total=len(traces), desc="rerun", unit="recording") as bar:
             log_traces(rec, traces, progress=bar.update)
         rec.flush()
+        rec.disconnect()  # writes the .rrd footer
         if config.rrd is not None:
             print(f"wrote rerun timeline to {config.rrd} (open with: rerun {config.rrd})")
     return 0

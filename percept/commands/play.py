@@ -34,7 +34,7 @@ class Config:
     connect: str | None = None
     """stream the live view to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy"""
     rrd: Path | None = None
-    """also save the live view to this .rrd file"""
+    """save the live view to this .rrd file (with or without a viewer)"""
     use_actions: bool = False
     """live: condition on the keys pressed instead of marginalising the action (as infer --use-actions)"""
     bank: Path | None = None
@@ -133,7 +133,7 @@ def run(config: Config) -> int:
 
         try:
             method = make_method(config.live, scenario, eta=scenario.eta, bank=config.bank)
-        except ValueError as e:
+        except (ValueError, OSError) as e:
             raise CommandError(str(e)) from None
         rec = open_stream("percept_play", config.rrd, config.spawn, config.connect)
         listener = LiveListener(rec, method, scenario, use_actions=config.use_actions)
