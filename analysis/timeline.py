@@ -22,7 +22,9 @@ _EMPTY, _WALL, _INJURY, _START, _UNCERTAIN = 0, 1, 2, 3, 4
 _CLASS_COLORS = {_EMPTY: (235, 235, 235), _WALL: (40, 40, 40), _INJURY: (220, 40, 40), _START: (60, 160, 60),
                  _UNCERTAIN: (240, 200, 60)}
 _OPTION_COLORS = {"empty": np.array([235, 235, 235]), "wall": np.array([40, 40, 40]), "injury": np.array([220, 40, 40])}
-_OBSERVED, _TRUE = (40, 110, 230), (30, 170, 70)
+_OBSERVED, _TRUE, _ENTROPY = (40, 110, 230), (30, 170, 70), (240, 140, 40)
+_SERIES_COLORS = ((228, 26, 28), (55, 126, 184), (77, 175, 74), (152, 78, 163), (255, 127, 0), (166, 86, 40),
+                  (247, 129, 191), (153, 153, 153), (255, 255, 51))
 
 
 def entity(name: str, *parts: str) -> str:
@@ -102,24 +104,31 @@ def log_trace(rec, trace, name: str | None = None) -> None:
     index = [rr.TimeColumn(STEP_TIMELINE, sequence=steps)]
     marg = trace.marginals  # [T+1, K]
 
-    # uncertain cells coloured by their marginal: Σ_option P(option) · colour(option)
+    # uncertain cells filled with Σ_option P(option) · colour(option), and labelled with their top option
     centers, labels = _cell_boxes(scenario)
     boxes = entity(name, "maze", "cells")
-    rec.log(boxes, rr.Boxes2D.from_fields(centers=centers, half_sizes=np.full_like(centers, 0.42), show_labels=True,
-                                          draw_order=3.0), static=True)
-    colors = np.zeros((len(steps), len(labels), 3))
+    rec.log(boxes, rr.Boxes2D.from_fields(centers=centers, half_sizes=np.full_like(centers, 0.5), show_labels=True,
+                                          colors=[_CLASS_COLORS[_UNCERTAIN]], draw_order=3.0), static=True)
+    h, w = scenario.shape
+    rc = np.array([scenario.cell_position(label) for label in labels])
+    base = np.array([_CLASS_COLORS[c] for c in range(len(_CLASS_COLORS))], dtype=np.uint8)[maze_image(scenario)]
+    fill = np.repeat(base[None], len(steps), axis=0)  # [T+1, H, W, 3] the maze, uncertain cells blended below
     text = [[""] * len(labels) for _ in steps]
     col = 0
     for j, (label, options) in enumerate(scenario.cells):
         block = marg[:, col: col + len(options)]
-        colors[:, j] = block @ np.stack([_OPTION_COLORS[o] for o in options])
+        fill[:, rc[j, 0], rc[j, 1]] = (block @ np.stack([_OPTION_COLORS[o] for o in options])).astype(np.uint8)
         top = block.argmax(axis=1)
         for k in range(len(steps)):
             text[k][j] = f"{label}: {options[top[k]]} {block[k, top[k]]:.2f}"
         col += len(options)
-    rec.send_columns(boxes, indexes=index, columns=rr.Boxes2D.columns(
-        colors=colors.reshape(-1, 3).astype(np.uint8), labels=[t for row in text for t in row],
-    ).partition(lengths=[len(labels)] * len(steps)))
+    rec.send_columns(boxes, indexes=index,
+                     columns=rr.Boxes2D.columns(labels=[t for row in text for t in row]).partition(
+                         lengths=[len(labels)] * len(steps)))
+    belief = entity(name, "maze", "belief")
+    for k in steps:
+        rec.set_time(STEP_TIMELINE, sequence=int(k))
+        rec.log(belief, rr.Image(fill[k], draw_order=1.0))
 
     # the posterior over θ as a bar chart (one call per step: bar charts do not batch)
     bars = entity(name, "posterior")
@@ -129,18 +138,19 @@ def log_trace(rec, trace, name: str | None = None) -> None:
 
     # series: each cell's marginal of every option but the first, p_true, entropy
     col = 0
-    for label, options in scenario.cells:
+    for j, (label, options) in enumerate(scenario.cells):
         for o, option in enumerate(options):
             if o > 0:
                 path = entity(name, "marginals", f"cell{label}", option)
-                rec.log(path, rr.SeriesLines(names=f"cell {label} {option}"), static=True)
+                color = _SERIES_COLORS[(j + o - 1) % len(_SERIES_COLORS)]
+                rec.log(path, rr.SeriesLines(names=f"cell {label} {option}", colors=[color]), static=True)
                 rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=marg[:, col + o]))
         col += len(options)
     if episode.ground_truth is not None:
         p_true = trace.posterior[:, episode.ground_truth.theta]
         rec.log(entity(name, "p_true"), rr.SeriesLines(names="P(true θ)", colors=[_TRUE]), static=True)
         rec.send_columns(entity(name, "p_true"), indexes=index, columns=rr.Scalars.columns(scalars=p_true))
-    rec.log(entity(name, "entropy"), rr.SeriesLines(names="entropy (nats)"), static=True)
+    rec.log(entity(name, "entropy"), rr.SeriesLines(names="entropy (nats)", colors=[_ENTROPY]), static=True)
     rec.send_columns(entity(name, "entropy"), indexes=index, columns=rr.Scalars.columns(scalars=trace.entropy))
 
 
@@ -170,14 +180,16 @@ def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int =
 
 
 def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
-                default_blueprint=None, strict: bool = False):
+                default_blueprint=None, strict: bool | None = None):
     """A rerun recording stream sinking where the user asked: an ``.rrd`` file, a spawned viewer,
-    and/or a viewer at ``connect``. Returns None when none was asked for."""
+    and/or a viewer at ``connect``. ``strict`` sets rerun's strict mode (None leaves it as it is).
+    Returns None when none was asked for."""
     if rrd is None and not spawn and connect is None:
         return None
     import rerun as rr
 
-    rr.set_strict_mode(strict)
+    if strict is not None:
+        rr.set_strict_mode(strict)
     rec = rr.RecordingStream(application_id)
     rec.set_log_time_enabled(False)
     sinks = []
