@@ -1,7 +1,9 @@
-"""Aggregate statistics of results tables (polars in, polars out).
+"""Aggregate statistics of results tables: polars in, polars out.
 
-A finished episode's posterior stays what it was at its last step: step-indexed statistics carry
-each recording's last row forward (``carry_forward``), so every recording counts at every step.
+Every function takes a results frame (eager or lazy, see :mod:`analysis.results`) and returns a
+small eager frame, grouped by ``by`` (default: the method). A finished episode's posterior stays what
+it was at its last step: step-indexed statistics carry each recording's last row forward
+(:func:`at_steps`), so every recording counts at every step.
 """
 
 from __future__ import annotations
@@ -12,21 +14,90 @@ import polars as pl
 
 from . import results as R
 
+# what identifies one posterior trace: the same recording can be replayed by several methods and η
+TRACE_KEY = (R.RECORDING, R.METHOD, R.ETA, R.USE_ACTIONS)
+Z_95 = 1.959963984540054
+
+
+def _lazy(frame: pl.DataFrame | pl.LazyFrame) -> pl.LazyFrame:
+    return frame.lazy()
+
 
 def at_steps(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int]) -> pl.LazyFrame:
-    """One row per (recording, method, target step): the row at ``min(step, n_steps)``, with the
-    target in column ``step`` and the row's own step in ``source_step``."""
-    lf = frame.lazy()
+    """One row per (trace, target step): the trace's row at ``min(step, n_steps)``, the target in
+    column ``step`` and the row's own step in ``source_step``."""
+    lf = _lazy(frame)
+    key = [c for c in TRACE_KEY if c in lf.collect_schema().names()]
     targets = pl.LazyFrame({"_target": list(steps)}, schema={"_target": pl.Int64})
-    keys = lf.select(R.RECORDING, R.METHOD, R.N_STEPS).unique()
-    wanted = keys.join(targets, how="cross").with_columns(
-        pl.min_horizontal(pl.col("_target"), pl.col(R.N_STEPS)).alias(R.STEP))
-    return (wanted.join(lf.drop(R.N_STEPS), on=[R.RECORDING, R.METHOD, R.STEP])
+    wanted = (lf.select(*key, R.N_STEPS).unique().join(targets, how="cross")
+              .with_columns(pl.min_horizontal("_target", R.N_STEPS).alias(R.STEP)))
+    return (wanted.join(lf.drop(R.N_STEPS), on=[*key, R.STEP], nulls_equal=True)
             .rename({R.STEP: "source_step"}).rename({"_target": R.STEP}))
 
 
-def mean_p_true(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int]) -> pl.DataFrame:
-    """Mean P(true θ) per method at each of ``steps`` (carried forward), with the count of recordings."""
+def _mean_band(col: str, name: str) -> list[pl.Expr]:
+    mean, sem = pl.col(col).mean(), pl.col(col).std() / pl.col(col).count().sqrt()
+    return [mean.alias(name), (mean - Z_95 * sem).alias(f"{name}_lo"), (mean + Z_95 * sem).alias(f"{name}_hi"),
+            pl.col(col).count().alias("recordings")]
+
+
+def p_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Mean P(true θ) at each step with a 95 % confidence band (normal approximation): Fig. 4."""
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
-            .group_by(R.METHOD, R.STEP).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true"), pl.len().alias("recordings"))
-            .sort(R.METHOD, R.STEP).collect())
+            .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).collect())
+
+
+def mean_p_true(frame, steps: Sequence[int], by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Mean P(true θ) per group at each of ``steps``, with the count of recordings."""
+    return p_true_by_step(frame, steps, by).select(*by, R.STEP, "mean_p_true", "recordings")
+
+
+def headline(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """One row per group, one column ``p_true@k`` per step, and the mean over steps 1..100."""
+    wide = (mean_p_true(frame, steps, by)
+            .with_columns(pl.format("p_true@{}", pl.col(R.STEP)).alias("_col"))
+            .pivot(on="_col", index=list(by), values="mean_p_true"))
+    overall = (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
+               .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).collect())
+    return wide.join(overall, on=list(by)).sort(*by)
+
+
+def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Per uncertain cell, the mean marginal probability of its true option at each step: Fig. 3.
+    Long format: ``cell``, ``mean_p_true_option``."""
+    lf = at_steps(frame, steps)
+    cells = [c for c in lf.collect_schema().names() if c.startswith("cell") and c.endswith("_p_true")]
+    return (lf.select(*by, R.STEP, *cells)
+            .unpivot(on=cells, index=[*by, R.STEP], variable_name="cell", value_name="_p")
+            .filter(pl.col("_p").is_not_null())
+            .with_columns(pl.col("cell").str.extract(r"^cell(\d+)_p_true$"))
+            .group_by(*by, "cell", R.STEP).agg(pl.col("_p").mean().alias("mean_p_true_option"))
+            .sort(*by, "cell", R.STEP).collect())
+
+
+def map_accuracy(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Fraction of recordings whose MAP θ is the true θ at each of ``steps``."""
+    return (at_steps(frame, steps).filter(pl.col(R.THETA_TRUE).is_not_null())
+            .group_by(*by, R.STEP).agg((pl.col(R.THETA_MAP) == pl.col(R.THETA_TRUE)).mean().alias("map_accuracy"))
+            .sort(*by, R.STEP).collect())
+
+
+def calibration(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,),
+                eps: float = 1e-12) -> pl.DataFrame:
+    """Brier score Σθ (P(θ) − [θ = true])² and log loss −log P(true θ) (floored at ``eps``), means."""
+    brier = (pl.col(R.POSTERIOR) * pl.col(R.POSTERIOR)).arr.sum() - 2 * pl.col(R.P_TRUE) + 1
+    return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
+            .group_by(*by, R.STEP)
+            .agg(brier.mean().alias("brier"), (-pl.col(R.P_TRUE).clip(lower_bound=eps).log()).mean().alias("log_loss"))
+            .sort(*by, R.STEP).collect())
+
+
+def action_prediction(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Next-action prediction P(a_k | Z_0:k) against the recorded actions, over every step that has
+    one: mean log-likelihood (nats), accuracy of the most probable action, and the count of steps."""
+    return (_lazy(frame).filter(pl.col(R.ACTION).is_not_null())
+            .group_by(*by)
+            .agg(pl.col(R.P_ACTION).clip(lower_bound=1e-12).log().mean().alias("action_log_lik"),
+                 (pl.col(R.ACTION_PROBS).arr.arg_max().cast(pl.Int64) == pl.col(R.ACTION)).mean().alias("action_accuracy"),
+                 pl.len().alias("steps"))
+            .sort(*by).collect())
