@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 N_ACTIONS = 4
@@ -56,12 +57,13 @@ class EnsembleLSTM(nn.Module):
         """z [Θ, B, T] long; returns (hidden outputs [Θ, B, T, H], final state)."""
         n, b, t = z.shape
         h, c = self.initial_state(b) if state is None else state
-        members = torch.arange(n)[:, None, None]
-        gx = self.w_x[members, z] + self.bias[:, :, None]  # [Θ, B, T, 4H]
+        n_inputs = self.w_x.shape[1]
+        offsets = (torch.arange(n) * n_inputs)[:, None, None]
+        gx = F.embedding(z + offsets, self.w_x.reshape(n * n_inputs, -1)) + self.bias[:, :, None]  # [Θ, B, T, 4H]
         hd = self.hidden
         outs = []
-        for k in range(t):
-            g = torch.baddbmm(gx[:, :, k], h, self.w_h)  # [Θ, B, 4H]
+        for gx_k in gx.unbind(2):  # unbind: one backward op for the whole sequence
+            g = torch.baddbmm(gx_k, h, self.w_h)  # [Θ, B, 4H]
             s = torch.sigmoid(g)
             c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
             h = s[..., 3 * hd:] * torch.tanh(c)

@@ -3,7 +3,7 @@ request, a rerun timeline (``--rrd`` file, ``--spawn`` a viewer, or ``--connect`
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 HELP = "infer the posterior over configurations from recordings"
@@ -31,6 +31,8 @@ class Config:
     """prior over θ: comma-separated weights, or a path to a JSON list (default: uniform)"""
     bank: Path | None = None
     """model bank folder for learned methods (default: the bank shipped for the scenario)"""
+    likelihood: str | None = None
+    """prediction-model likelihood of learned methods: categorical or paper (default: the bank's)"""
     batch_size: int = 512
     """recordings replayed together in one vectorised batch"""
     seed: int = 0
@@ -58,14 +60,48 @@ def parse_prior(spec: str | None, n_theta: int):
     return prior
 
 
-def infer(config: Config, quiet: bool = False):
-    """Run the configured inference; returns (results frame, traces)."""
+def infer_episodes(episodes, method: str, eta: float | None = None, use_actions: bool = False,
+                   prior: str | None = None, batch_size: int = 512, quiet: bool = False, **method_options):
+    """Replay read episodes through ``method``, grouped by scenario and η (``eta`` overrides each
+    recording's own). Methods see the episodes without ground truth; the traces come back with the
+    full episodes, for scoring. Returns (results frame, traces)."""
     import polars as pl
     from tqdm import tqdm
 
     from analysis.results import traces_to_frame
     from inference import run_batch
     from inference.methods import make_method
+
+    from ..cli import CommandError
+
+    groups: dict[tuple, list] = {}
+    for ep in episodes:
+        ep_eta = eta if eta is not None else (ep.metadata_float("eta") or ep.scenario.eta)
+        groups.setdefault((ep.scenario.sha256, ep_eta), []).append(ep)
+    frames, traces = [], []
+    with tqdm(total=sum(ep.n_steps + 1 for ep in episodes), desc=f"infer {method}", unit="step",
+              disable=quiet) as bar:
+        for (_, group_eta), eps in groups.items():
+            scenario = eps[0].scenario
+            try:
+                m = make_method(method, scenario, eta=group_eta, **method_options)
+                weights = parse_prior(prior, scenario.n_theta)
+            except ValueError as e:
+                raise CommandError(str(e)) from None
+            for lo in range(0, len(eps), batch_size):
+                chunk = eps[lo: lo + batch_size]
+                blind = run_batch(m, [ep.without_ground_truth() for ep in chunk], prior=weights, use_actions=use_actions)
+                out = [replace(tr, episode=ep) for tr, ep in zip(blind, chunk)]  # ground truth back, for scoring only
+                traces.extend(out)
+                frames.append(traces_to_frame(out, eta=group_eta, use_actions=use_actions))
+                bar.update(sum(ep.n_steps + 1 for ep in chunk))
+    return pl.concat(frames, how="diagonal_relaxed"), traces
+
+
+def infer(config: Config, quiet: bool = False):
+    """Run the configured inference on the configured files; returns (results frame, traces)."""
+    from tqdm import tqdm
+
     from recorder import find_recordings, read
 
     from ..cli import CommandError
@@ -74,30 +110,11 @@ def infer(config: Config, quiet: bool = False):
     if not paths:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
     episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=quiet)]
-    groups: dict[tuple, list] = {}
-    for ep in episodes:
-        eta = config.eta if config.eta is not None else (ep.metadata_float("eta") or ep.scenario.eta)
-        groups.setdefault((ep.scenario.sha256, eta), []).append(ep)
-    frames, traces = [], []
-    with tqdm(total=sum(ep.n_steps + 1 for ep in episodes), desc=f"infer {config.method}", unit="step",
-              disable=quiet) as bar:
-        for (_, eta), eps in groups.items():
-            scenario = eps[0].scenario
-            try:
-                method = make_method(config.method, scenario, eta=eta, bank=config.bank, seed=config.seed)
-                prior = parse_prior(config.prior, scenario.n_theta)
-            except ValueError as e:
-                raise CommandError(str(e)) from None
-            for lo in range(0, len(eps), config.batch_size):
-                batch = [ep.without_ground_truth() for ep in eps[lo: lo + config.batch_size]]
-                out = run_batch(method, batch, prior=prior, use_actions=config.use_actions)
-                # re-attach ground truth for scoring only, after the posterior is computed
-                for tr, ep in zip(out, eps[lo: lo + config.batch_size]):
-                    object.__setattr__(tr, "episode", ep)
-                traces.extend(out)
-                frames.append(traces_to_frame(out, eta=eta, use_actions=config.use_actions))
-                bar.update(sum(ep.n_steps + 1 for ep in batch))
-    return pl.concat(frames, how="diagonal_relaxed"), traces
+    options = {"bank": config.bank, "seed": config.seed}
+    if config.likelihood is not None:
+        options["likelihood"] = config.likelihood
+    return infer_episodes(episodes, config.method, config.eta, config.use_actions, config.prior, config.batch_size,
+                          quiet, **options)
 
 
 def run(config: Config) -> int:

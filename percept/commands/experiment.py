@@ -1,0 +1,53 @@
+"""Reproduce the paper's section V: Fig. 1 (one trajectory's per-cell posteriors), Figs. 3-4 (all
+configurations × trajectories, every method), Fig. 5 (η at inference, and the simulated human's η
+against the model's). Writes results parquet, PNG figures and report.md into --out."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HELP = "reproduce the paper's experiments (figures and report)"
+ALL_METHODS = ("exact", "learned", "trajectory", "supervised")
+
+
+@dataclass(frozen=True)
+class Config:
+    name: str = field(default="paper", metadata={"positional": True, "choices": ["paper"]})
+    """which experiment: paper"""
+    out: Path = Path("experiment")
+    """folder for recordings, results, figures and report.md"""
+    quick: bool = False
+    """a small version for tests: 1 trajectory per configuration, the η grid for exact only"""
+    agent: str = "planner"
+    """who generates the trajectories: planner or drqn"""
+    methods: str = ",".join(ALL_METHODS)
+    """comma-separated methods to compare"""
+    episodes: int | None = None
+    """trajectories per configuration (default: 10, or 1 with --quick)"""
+    seed: int = 0
+    """seed of the recorded trajectories"""
+    bank: Path | None = None
+    """model bank for the learned methods (default: the shipped one)"""
+
+    def __post_init__(self):
+        if self.agent not in ("planner", "drqn"):
+            raise ValueError("--agent must be planner or drqn")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+
+
+def run(config: Config) -> int:
+    from ..experiment import ETAS, PaperExperiment, run_paper
+
+    methods = tuple(m.strip() for m in config.methods.split(",") if m.strip())
+    eta_methods = tuple(m for m in methods if m in ("learned", "exact"))
+    exp = PaperExperiment(
+        out=config.out, agent=config.agent, seed=config.seed, methods=methods,
+        episodes=config.episodes or (1 if config.quick else 10), etas=ETAS, eta_methods=eta_methods,
+        grid_methods=tuple(m for m in eta_methods if not config.quick or m == "exact") or eta_methods[:1],
+        grid_episodes=1 if config.quick else 2, bank=config.bank,
+    )
+    path = run_paper(exp)
+    print(f"wrote {path}")
+    return 0

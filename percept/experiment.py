@@ -1,0 +1,159 @@
+"""The paper's section V on this platform (``percept experiment paper``).
+
+1. A fixed ground truth (cells 1 and 3 empty, 2 and 4 walls, 5 an injury) and one 14-step
+   trajectory: per-cell posteriors over time (Fig. 1) and its rerun timeline.
+2. Every configuration × N trajectories through every method over 100 steps (Figs. 3 and 4).
+3. The behaviour model's η at inference swept over the same trajectories (Fig. 5), and the grid of the
+   simulated human's η against the model's η.
+
+Everything lands in one folder: recordings, results parquet, PNG figures, ``report.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import polars as pl
+
+PAPER_CELLS = {"1": "empty", "2": "wall", "3": "empty", "4": "wall", "5": "injury"}
+ETAS = (0.001, 0.01, 0.1, 1.0, 10.0, 100.0)
+FIG1_STEPS = 14
+
+
+@dataclass(frozen=True)
+class PaperExperiment:
+    """Resolved settings of one run (saved in the report)."""
+
+    out: Path
+    agent: str
+    seed: int
+    methods: tuple[str, ...]
+    episodes: int
+    etas: tuple[float, ...]
+    eta_methods: tuple[str, ...]
+    grid_methods: tuple[str, ...]
+    grid_episodes: int
+    bank: Path | None = None
+
+
+def _record(scenario, agent_name: str, eta: float | None, thetas, episodes: int, seed: int, out: Path, config: dict):
+    from recorder import make_agent, read, record
+
+    agent = make_agent(agent_name, scenario, eta)
+    return [read(p) for p in record(scenario, agent, list(thetas), episodes, seed, out, config)]
+
+
+def run_paper(exp: PaperExperiment, progress=print) -> Path:
+    """Run the experiment; returns the report's path."""
+    from analysis import figures as F
+    from analysis import metrics as M
+    from analysis import results as R
+    from analysis.report import markdown_table, summary_sections, write_report
+    from analysis.timeline import blueprint, log_trace, open_stream
+    from recorder import load_scenario
+
+    from ._args import resolved
+    from .commands.infer import infer_episodes
+
+    t0 = time.perf_counter()
+    out = Path(exp.out)
+    scenario = load_scenario("rescue")
+    config = resolved(exp)
+    options = {"bank": exp.bank, "seed": exp.seed}
+    timings: dict[str, float] = {}
+    figures: dict[str, Path] = {}
+    sections: list[tuple[str, str]] = []
+
+    def infer(episodes, method, eta=None):
+        return infer_episodes(episodes, method, eta=eta, quiet=True, **options)
+
+    # 1. one 14-step trajectory under the paper's ground truth (Fig. 1)
+    t = time.perf_counter()
+    theta_star = scenario.theta_of_cells(PAPER_CELLS)
+    progress(f"[1/3] Fig. 1: θ = {theta_star} ({PAPER_CELLS}), one {FIG1_STEPS}-step {exp.agent} trajectory")
+    (full,) = _record(scenario, exp.agent, None, [theta_star], 1, exp.seed, out / "recordings" / "fig1", config)
+    k = min(FIG1_STEPS, full.n_steps)
+    gt = full.ground_truth
+    short = replace(full, observations=full.observations[: k + 1],
+                    actions=None if full.actions is None else full.actions[:k], end_reason=None,
+                    ground_truth=replace(gt, positions=gt.positions[: k + 1], rescued_counts=gt.rescued_counts[: k + 1],
+                                         rewards=gt.rewards[: k + 1]))
+    fig1_frames, fig1_traces = [], []
+    for method in exp.methods:
+        frame, traces = infer([short], method)
+        fig1_frames.append(frame)
+        fig1_traces.extend(traces)
+        figures[f"fig1_{method}"] = F.fig_trajectory(frame, scenario, short.observations, out / f"fig1_trajectory_{method}.png",
+                                                     truth=gt.positions[: k + 1])
+    fig1 = pl.concat(fig1_frames, how="diagonal_relaxed")
+    R.write_results(fig1, out / "results_fig1.parquet")
+    names = [f"fig1_{trace.method}" for trace in fig1_traces]
+    rec = open_stream("percept_experiment_fig1", out / "fig1.rrd", default_blueprint=blueprint(names))
+    for name, trace in zip(names, fig1_traces):
+        log_trace(rec, trace, name)
+    rec.flush()
+    rec.disconnect()
+    cells_cols = [f"cell{label}_{o}" for label, opts in scenario.cells for o in opts[1:]]
+    sections.append((f"Fig. 1: per-cell posteriors on one {k}-step trajectory (θ = {theta_star})",
+                     markdown_table(fig1.filter(pl.col(R.STEP).is_in([0, k // 2, k]))
+                                    .select(R.METHOD, R.STEP, *cells_cols, R.P_TRUE).sort(R.METHOD, R.STEP))))
+    timings["fig1"] = time.perf_counter() - t
+
+    # 2. every configuration × N trajectories through every method (Figs. 3, 4)
+    t = time.perf_counter()
+    progress(f"[2/3] Figs. 3-4: {scenario.n_theta} configurations × {exp.episodes} {exp.agent} trajectories, "
+             f"methods {', '.join(exp.methods)}")
+    episodes = _record(scenario, exp.agent, None, range(scenario.n_theta), exp.episodes, exp.seed, out / "recordings" / "main",
+                       config)
+    main = pl.concat([infer(episodes, m)[0] for m in exp.methods], how="diagonal_relaxed")
+    R.write_results(main, out / "results.parquet")
+    figures["fig4"] = F.fig_p_true(M.p_true_by_step(main), out / "fig4_p_true.png")
+    figures["fig3"] = F.fig_cells(M.cell_true_by_step(main), out / "fig3_cells.png")
+    for title, body in summary_sections(main):
+        sections.append((f"{title}: {len(episodes)} trajectories", body))
+    per_theta = (M.at_steps(main, range(1, 101)).group_by(R.METHOD, R.THETA_TRUE)
+                 .agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).collect()
+                 .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_1_100").sort(R.THETA_TRUE))
+    sections.append(("Mean P(true θ) over steps 1-100, per configuration", markdown_table(per_theta)))
+    timings["main"] = time.perf_counter() - t
+
+    # 3. η at inference (Fig. 5), and the simulated human's η against the model's η
+    t = time.perf_counter()
+    progress(f"[3/3] Fig. 5: η ∈ {list(exp.etas)} at inference ({', '.join(exp.eta_methods)}); "
+             f"grid of human η × model η ({', '.join(exp.grid_methods)})")
+    eta_frames = [infer(episodes, m, eta)[0] for m in exp.eta_methods for eta in exp.etas]
+    ablation = pl.concat(eta_frames, how="diagonal_relaxed")
+    R.write_results(ablation, out / "results_eta.parquet")
+    for m in exp.eta_methods:
+        by = M.p_true_by_step(ablation.filter(pl.col(R.METHOD) == m), by=(R.METHOD, R.ETA))
+        figures[f"fig5_{m}"] = F.fig_eta(by, out / f"fig5_eta_{m}.png")
+    sections.append(("Fig. 5: η at inference", markdown_table(M.headline(ablation, by=(R.METHOD, R.ETA)))))
+
+    grid_frames = []
+    for i, human_eta in enumerate(exp.etas):
+        eps = _record(scenario, exp.agent, human_eta, range(scenario.n_theta), exp.grid_episodes, exp.seed + 1 + i,
+                      out / "recordings" / f"human_eta_{human_eta:g}", config)
+        for m in exp.grid_methods:
+            for eta in exp.etas:
+                grid_frames.append(infer(eps, m, eta)[0].with_columns(pl.lit(human_eta).alias("human_eta")))
+    grid_results = pl.concat(grid_frames, how="diagonal_relaxed")
+    R.write_results(grid_results, out / "results_eta_grid.parquet")
+    grid = M.headline(grid_results, by=(R.METHOD, "human_eta", R.ETA))
+    for m in exp.grid_methods:
+        figures[f"grid_{m}"] = F.fig_eta_grid(grid.filter(pl.col(R.METHOD) == m), out / f"fig5_eta_grid_{m}.png")
+    sections.append(("Simulated human's η × model's η", markdown_table(grid)))
+    timings["eta"] = time.perf_counter() - t
+
+    total = time.perf_counter() - t0
+    preamble = "\n".join([
+        f"Agent generating the trajectories: `{exp.agent}`; seeds: Fig. 1 and Figs. 3-5 `{exp.seed}`, "
+        f"human-η grid `{exp.seed + 1}`..`{exp.seed + len(exp.etas)}` (one per η).",
+        f"Methods: {', '.join(f'`{m}`' for m in exp.methods)}; bank: `{exp.bank or 'shipped'}`.",
+        f"Runtime: {total:.0f} s (Fig. 1 {timings['fig1']:.0f} s, Figs. 3-4 {timings['main']:.0f} s, "
+        f"Fig. 5 and the grid {timings['eta']:.0f} s).",
+        "",
+        "Config: `" + str({k: v for k, v in config.items()}) + "`",
+    ])
+    return write_report(out, "The paper's experiments (section V)", sections, figures, preamble)
