@@ -30,6 +30,7 @@ def test_demo_records_infers_and_reports(tmp_path, capsys):
     assert (out / "demo.rrd").stat().st_size > 10_000
     text = capsys.readouterr().out
     assert "mean P(true θ) final" in text and "MAP = true θ" in text
+    assert (out / "report" / "report.md").exists() and (out / "report" / "fig4_p_true.png").exists()
 
 
 def test_infer_rejects_a_file_that_is_not_a_recording(tmp_path, capsys):

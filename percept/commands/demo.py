@@ -1,6 +1,6 @@
 """The main job on the built-in default: record one seeded planner episode per configuration of
-``rescue``, replay them through the exact filter, and write the parquet results and a rerun
-timeline into ``--out``."""
+``rescue``, replay them through the exact filter, and write the parquet results, a rerun timeline
+and a small report (figures and tables) into ``--out``."""
 
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ def run(config: Config) -> int:
 
     import polars as pl
 
+    from analysis.report import report_from_results
     from analysis.results import P_TRUE, STEP, THETA_MAP, THETA_TRUE
     from . import infer as infer_cmd
     from . import record as record_cmd
@@ -49,5 +50,7 @@ def run(config: Config) -> int:
         print(f"  mean P(true θ) @ {k:<4} " + ("n/a" if v is None else f"{v:.3f} (episodes still running)"))
     print(f"  mean P(true θ) final  {last[P_TRUE].mean():.3f}")
     print(f"  MAP = true θ          {(last[THETA_MAP] == last[THETA_TRUE]).mean():.1%}")
+    report = report_from_results(infer_cfg.out, config.out / "report")
+    print(f"  report                {report} (figures beside it)")
     print(f"  done in {time.perf_counter() - t0:.1f} s; review with: rerun {infer_cfg.rrd}")
     return 0
