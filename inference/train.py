@@ -57,6 +57,9 @@ class TrainConfig:
     """collect-then-learn iterations of the DRQN"""
     collect_episodes: int = 4
     """episodes per θ collected each iteration (all θ in lockstep)"""
+    demo_episodes: int = 2
+    """planner episodes per θ added to the replay each iteration (exploration aid: ε-greedy random walks
+    almost never reach an injury within the horizon; Q-learning is off-policy, so they only add data)"""
     grad_steps: int = 2
     """gradient steps per iteration"""
     batch_episodes: int = 16
@@ -94,7 +97,7 @@ class TrainConfig:
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
         for name in ("drqn_iterations", "collect_episodes", "grad_steps", "batch_episodes", "replay_episodes",
-                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step"):
+                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step", "demo_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
         if self.eta is not None and self.eta < 0:
@@ -376,6 +379,7 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
             eps = _epsilon(config, it)
             episodes = run_episodes(scenario, drqn_policy(drqn, "epsilon", rng, epsilon=eps), config.collect_episodes, rng)
             replay.add(episodes)
+            replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.demo_episodes, rng))
             losses = []
             for _ in range(config.grad_steps):
                 per_theta = td_loss(drqn, target, replay.sample(config.batch_episodes, rng), scenario.gamma, config.n_step)

@@ -1,0 +1,146 @@
+"""Method ``learned`` (the paper's eq. 13) and agent ``drqn``, both from a model bank.
+
+For every configuration θ the posterior factor of step r is
+
+    Σ_a ϑ_θ(Z_r | Z_0:r-1, a) π_θ(a | h_r-1) · (1 - P_θ(end at r-1 | Z_0:r-1))
+
+with the behaviour model (II) π_θ = softmax(η Q_θ) of eq. (8)-(9) from the DRQN, and the prediction
+model (I) ϑ_θ from the predictor: ``categorical`` (a softmax over free cells, a proper likelihood of
+Z_r) or ``paper`` (eq. 12: softmax over actions of -ξ ‖Z_r - F_θ(Z_0:r-1, a)‖₂ on the expected
+(row, col) of eq. 11). With recorded actions the sum is replaced by the recorded a. The end head
+models how the episode stops (the exact filter's terminal states). Nothing here reads ground truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from recorder import Scenario
+from recorder.agents import register_agent
+from recorder.sim import boltzmann, sample_categorical
+
+from .bank import LIKELIHOODS, Bank, load_bank
+from .methods import register_method
+from .models import N_ACTIONS, NO_ACTION, LSTMState, take_members
+
+
+@dataclass(frozen=True)
+class LearnedState:
+    """Per (θ, recording): both LSTM states, the predictor's summary of Z_0:k and Q_θ(h_k, ·)."""
+
+    q_state: LSTMState  # [Θ, R, H] each
+    p_state: LSTMState
+    summary: torch.Tensor  # [Θ, R, 1, H]
+    q: torch.Tensor  # [Θ, R, A]
+
+
+class LearnedMethod:
+    """Eq. (13) with the DRQN behaviour model and the LSTM prediction model of a :class:`Bank`."""
+
+    name = "learned"
+
+    def __init__(self, scenario: Scenario, bank: Bank, eta: float | None = None, likelihood: str | None = None,
+                 xi: float | None = None):
+        self.scenario, self.bank = scenario, bank
+        self.eta = bank.eta if eta is None else float(eta)
+        self.likelihood = bank.likelihood if likelihood is None else likelihood
+        if self.likelihood not in LIKELIHOODS:
+            raise ValueError(f"--likelihood {self.likelihood!r}: choose one of {', '.join(LIKELIHOODS)}")
+        self.xi = bank.xi if xi is None else float(xi)
+        self._rc = torch.from_numpy(scenario.world.cells_rc).float()  # [F, 2]
+        self._drqn, self._pred = bank.drqn, bank.predictor
+
+    def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
+        zt = torch.from_numpy(np.asarray(z, dtype=np.int64))[None, :, None].expand(self.scenario.n_theta, -1, 1)
+        q, q_state = self._drqn(zt, None if state is None else state.q_state)
+        summary, p_state = self._pred(zt, None if state is None else state.p_state)
+        return LearnedState(q_state, p_state, summary, q[:, :, 0])
+
+    def _log_pred(self, summary: torch.Tensor, z: np.ndarray, slots: slice) -> torch.Tensor:
+        """log ϑ_θ(z | Z_0:k, a) [Θ, R, A'] for the action slots ``slots``."""
+        logits, mean = self._pred.heads(summary)  # [Θ, R, 1, A+1, F], [Θ, R, 1, A+1, 2]
+        zt = torch.from_numpy(np.asarray(z, dtype=np.int64))
+        if self.likelihood == "categorical":
+            logp = torch.log_softmax(logits[:, :, 0, slots], dim=-1)  # [Θ, R, A', F]
+            idx = zt[None, :, None, None].expand(logp.shape[0], -1, logp.shape[2], 1)
+            return logp.gather(-1, idx)[..., 0]
+        dist = torch.linalg.vector_norm(mean[:, :, 0, slots] - self._rc[zt][None, :, None], dim=-1)  # [Θ, R, A']
+        return torch.log_softmax(-self.xi * dist, dim=-1)  # eq. (12): normalised over actions
+
+    def start(self, z0: np.ndarray) -> tuple[LearnedState, np.ndarray]:
+        with torch.inference_mode():
+            state = self._advance(None, z0)
+            if self.likelihood == "categorical":
+                init = self._pred.initial_summary(len(z0))
+                ll = self._log_pred(init, z0, slice(NO_ACTION, NO_ACTION + 1))[..., 0]  # log P(z_0 | θ)
+            else:
+                ll = torch.zeros(self.scenario.n_theta, len(z0))
+        return state, ll.T.double().numpy()
+
+    def step(self, state: LearnedState, z_next: np.ndarray, action: np.ndarray | None) -> tuple[LearnedState, np.ndarray]:
+        with torch.inference_mode():
+            log_pred = self._log_pred(state.summary, z_next, slice(0, N_ACTIONS))  # (I) [Θ, R, A]
+            log_pi = torch.log_softmax(self.eta * state.q.double(), dim=-1).float()  # (II) eq. (8)-(9)
+            joint = log_pred + log_pi
+            if action is None:
+                ll = torch.logsumexp(joint, dim=-1)  # eq. (13): the unobserved action marginalised
+            else:
+                a = torch.from_numpy(np.asarray(action, dtype=np.int64))
+                ll = joint.gather(-1, a[None, :, None].expand(joint.shape[0], -1, 1))[..., 0]
+            ll = ll + torch.nn.functional.logsigmoid(-self._pred.end_logit(state.summary)[..., 0])  # not ended at k
+            new_state = self._advance(state, z_next)
+        return new_state, ll.T.double().numpy()
+
+    def action_probs(self, state: LearnedState) -> np.ndarray:
+        q = state.q.double().numpy().transpose(1, 0, 2)  # [R, Θ, A]
+        return boltzmann(q, self.eta)
+
+    def end(self, state: LearnedState, terminated: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            logit = self._pred.end_logit(state.summary)[..., 0].double()  # [Θ, R]
+            term = torch.from_numpy(np.asarray(terminated, dtype=bool))[None]
+            ll = torch.where(term, torch.nn.functional.logsigmoid(logit), torch.nn.functional.logsigmoid(-logit))
+        return ll.T.numpy()
+
+    def select(self, state: LearnedState, rows) -> LearnedState:
+        sel = lambda t: t[:, rows]  # noqa: E731
+        return LearnedState((sel(state.q_state[0]), sel(state.q_state[1])),
+                            (sel(state.p_state[0]), sel(state.p_state[1])), sel(state.summary), sel(state.q))
+
+
+def make_learned(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
+                 likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
+    """Factory of method ``learned``: ``bank`` folder (None: the bank shipped for the scenario)."""
+    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi)
+
+
+class DrqnAgent:
+    """A simulated human acting by π_θ(a | h) = softmax(η Q_θ(h, ·)) of the bank's DRQN (the paper's
+    test setting). The DRQN sees only the observations."""
+
+    name = "drqn"
+
+    def __init__(self, scenario: Scenario, eta: float | None = None, bank: Path | str | None = None):
+        self.scenario = scenario
+        self.bank = load_bank(bank, scenario)
+        self.eta = self.bank.eta if eta is None else float(eta)
+
+    def begin(self, thetas: np.ndarray):
+        model = take_members(self.bank.drqn, torch.as_tensor(np.asarray(thetas, dtype=np.int64)))
+        state = None
+
+        def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:
+            nonlocal state
+            with torch.inference_mode():
+                q, state = model(torch.from_numpy(np.asarray(z, dtype=np.int64))[:, None, None], state)
+            return sample_categorical(boltzmann(q[:, 0, 0].double().numpy(), self.eta), u)
+
+        return act
+
+
+register_method("learned", make_learned)
+register_agent("drqn", DrqnAgent)
