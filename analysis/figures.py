@@ -109,7 +109,7 @@ def fig_trajectory(frame: pl.DataFrame, scenario, observations: np.ndarray, path
     return _save(fig, path)
 
 
-def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA) -> Path:
+def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA, title: str = "Ablation of the Boltzmann η") -> Path:
     """Fig. 5: mean P(true θ) per step for each behaviour-model η."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
@@ -118,13 +118,14 @@ def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA) -> Path:
     for i, eta in enumerate(etas):
         d = by_step.filter(pl.col(eta_col) == eta).sort(R.STEP)
         ax.plot(d[R.STEP], d["mean_p_true"], color=cmap(i / max(1, len(etas) - 1)), lw=2, label=f"η = {eta:g}")
-    ax.set(xlabel="step k", ylabel="mean P(true θ | Z₀:ₖ)", ylim=(0, 1.02), title="Ablation of the Boltzmann η")
+    ax.set(xlabel="step k", ylabel="mean P(true θ | Z₀:ₖ)", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
 
 
-def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_1_100") -> Path:
+def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_1_100",
+                 title: str = "mean P(true θ), steps 1-100") -> Path:
     """Heat map of ``value`` over (simulated human's η, model's η): columns ``human_eta``, ``eta``."""
     plt = _plt()
     hs = sorted(grid["human_eta"].unique().to_list())
@@ -140,7 +141,7 @@ def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_1_100
                 ax.text(j, i, f"{z[i, j]:.2f}", ha="center", va="center", color="w" if z[i, j] < 0.6 else "k", fontsize=8)
     ax.set_xticks(range(len(ms)), [f"{m:g}" for m in ms])
     ax.set_yticks(range(len(hs)), [f"{h:g}" for h in hs])
-    ax.set(xlabel="model η (inference)", ylabel="simulated human η", title="mean P(true θ), steps 1-100")
+    ax.set(xlabel="model η (inference)", ylabel="simulated human η", title=title)
     fig.colorbar(im, ax=ax)
     return _save(fig, path)
 

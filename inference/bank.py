@@ -29,7 +29,7 @@ BANK_FORMAT = 1
 LIKELIHOODS = ("categorical", "paper")
 _REQUIRED = ("format", "scenario_name", "scenario_sha256", "thetas", "eta", "xi", "likelihood", "architecture",
              "train_config", "seed", "version", "metrics", "weights_sha256")
-_ARCH = ("n_theta", "n_cells", "hidden", "head_hidden")
+_ARCH = ("n_theta", "n_cells", "hidden", "head_hidden", "predictor_hidden")
 
 
 class BankError(ValueError):
@@ -64,9 +64,11 @@ def theta_order(scenario: Scenario) -> list[dict[str, str]]:
 
 
 def build_models(architecture: dict[str, int], seed: int = 0) -> tuple[DRQN, Predictor]:
-    """Fresh ensembles of the given architecture (``n_theta``, ``n_cells``, ``hidden``, ``head_hidden``)."""
-    args = (architecture["n_theta"], architecture["n_cells"], architecture["hidden"], architecture["head_hidden"])
-    return DRQN(*args, seed=seed), Predictor(*args, seed=seed)
+    """Fresh ensembles of the given architecture (``n_theta``, ``n_cells``, ``hidden`` of the DRQN,
+    ``predictor_hidden``, ``head_hidden``)."""
+    a = architecture
+    return (DRQN(a["n_theta"], a["n_cells"], a["hidden"], a["head_hidden"], seed=seed),
+            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed))
 
 
 def _sha256(path: Path) -> str:

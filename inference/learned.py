@@ -25,7 +25,7 @@ from recorder.sim import boltzmann, sample_categorical
 
 from .bank import LIKELIHOODS, Bank, load_bank
 from .methods import register_method
-from .models import N_ACTIONS, NO_ACTION, LSTMState, take_members
+from .models import N_ACTIONS, NO_ACTION, LSTMState, flush_denormal, take_members
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,7 @@ class LearnedMethod:
     """Eq. (13) with the DRQN behaviour model and the LSTM prediction model of a :class:`Bank`."""
 
     name = "learned"
+    uniform_behaviour = False  # the trajectory baseline weights the unobserved action uniformly instead
 
     def __init__(self, scenario: Scenario, bank: Bank, eta: float | None = None, likelihood: str | None = None,
                  xi: float | None = None):
@@ -72,7 +73,7 @@ class LearnedMethod:
         return torch.log_softmax(-self.xi * dist, dim=-1)  # eq. (12): normalised over actions
 
     def start(self, z0: np.ndarray) -> tuple[LearnedState, np.ndarray]:
-        with torch.inference_mode():
+        with torch.inference_mode(), flush_denormal():
             state = self._advance(None, z0)
             if self.likelihood == "categorical":
                 init = self._pred.initial_summary(len(z0))
@@ -82,9 +83,9 @@ class LearnedMethod:
         return state, ll.T.double().numpy()
 
     def step(self, state: LearnedState, z_next: np.ndarray, action: np.ndarray | None) -> tuple[LearnedState, np.ndarray]:
-        with torch.inference_mode():
+        with torch.inference_mode(), flush_denormal():
             log_pred = self._log_pred(state.summary, z_next, slice(0, N_ACTIONS))  # (I) [Θ, R, A]
-            log_pi = torch.log_softmax(self.eta * state.q.double(), dim=-1).float()  # (II) eq. (8)-(9)
+            log_pi = self._log_behaviour(state.q)  # (II) eq. (8)-(9)
             joint = log_pred + log_pi
             if action is None:
                 ll = torch.logsumexp(joint, dim=-1)  # eq. (13): the unobserved action marginalised
@@ -95,12 +96,20 @@ class LearnedMethod:
             new_state = self._advance(state, z_next)
         return new_state, ll.T.double().numpy()
 
+    def _log_behaviour(self, q: torch.Tensor) -> torch.Tensor:
+        """log π_θ(a | h_k) [Θ, R, A]: the Boltzmann policy over the DRQN's Q, or uniform."""
+        if self.uniform_behaviour:
+            return torch.full_like(q, -float(np.log(q.shape[-1])))
+        return torch.log_softmax(self.eta * q.double(), dim=-1).float()
+
     def action_probs(self, state: LearnedState) -> np.ndarray:
         q = state.q.double().numpy().transpose(1, 0, 2)  # [R, Θ, A]
+        if self.uniform_behaviour:
+            return np.full(q.shape, 1.0 / q.shape[-1])
         return boltzmann(q, self.eta)
 
     def end(self, state: LearnedState, terminated: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
+        with torch.inference_mode(), flush_denormal():
             logit = self._pred.end_logit(state.summary)[..., 0].double()  # [Θ, R]
             term = torch.from_numpy(np.asarray(terminated, dtype=bool))[None]
             ll = torch.where(term, torch.nn.functional.logsigmoid(logit), torch.nn.functional.logsigmoid(-logit))
@@ -135,7 +144,7 @@ class DrqnAgent:
 
         def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:
             nonlocal state
-            with torch.inference_mode():
+            with torch.inference_mode(), flush_denormal():
                 q, state = model(torch.from_numpy(np.asarray(z, dtype=np.int64))[:, None, None], state)
             return sample_categorical(boltzmann(q[:, 0, 0].double().numpy(), self.eta), u)
 

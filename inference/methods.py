@@ -1,5 +1,5 @@
-"""The registry of posterior methods: ``exact`` here; the learned method and the baselines register
-themselves from their own modules."""
+"""The registry of posterior methods: ``exact`` here; ``learned`` and the baselines ``trajectory`` and
+``supervised`` register themselves from their own modules (imported on first use: they need torch)."""
 
 from __future__ import annotations
 
@@ -44,4 +44,4 @@ def _load_plugins() -> None:
                 raise
 
 
-_PLUGINS: list[str] = []
+_PLUGINS: list[str] = ["inference.learned", "inference.trajectory", "inference.supervised"]

@@ -14,6 +14,7 @@ Inputs are free-cell indices (see :class:`~recorder.scenario.World`). Tensors ar
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -146,6 +147,17 @@ class Predictor(nn.Module):
     def end_logit(self, h: torch.Tensor) -> torch.Tensor:
         """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
         return self.end(h)[..., 0]
+
+
+@contextlib.contextmanager
+def flush_denormal():
+    """Flush denormal floats to zero while inside: saturated LSTM gates otherwise produce denormals
+    that make CPU matmuls up to 5x slower."""
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(False)
 
 
 def take_members(module: nn.Module, index: torch.Tensor) -> nn.Module:

@@ -29,7 +29,7 @@ from recorder import sim
 from recorder.agents import planner_q
 
 from .bank import LIKELIHOODS, BankError, build_models, read_torch_checkpoint, save_bank
-from .models import DRQN, N_ACTIONS, NO_ACTION, Predictor
+from .models import DRQN, N_ACTIONS, NO_ACTION, Predictor, flush_denormal
 
 CURVES_FILE = "curves.parquet"
 CHECKPOINT_FILE = "checkpoint.pt"
@@ -45,34 +45,42 @@ class TrainConfig:
     """seed of initialisation, exploration, replay sampling and the predictor's data"""
     eta: float | None = None
     """Boltzmann η of π_θ (eq. 8) for the predictor's trajectories (None: the scenario's human.eta)"""
-    xi: float = 1.0
+    xi: float = 4.0
     """ξ of the ``paper`` likelihood, eq. (12)"""
     likelihood: str = "categorical"
     """default likelihood of the bank: categorical or paper"""
-    hidden: int = 64
-    """LSTM width of both ensembles"""
+    hidden: int = 32
+    """LSTM width of the DRQN"""
+    predictor_hidden: int = 64
+    """LSTM width of the predictor"""
     head_hidden: int = 64
     """width of the heads' hidden layer"""
-    drqn_iterations: int = 1500
+    pretrain_episodes: int = 32
+    """planner episodes per θ that seed the replay before the first iteration"""
+    pretrain_steps: int = 500
+    """gradient steps on the seeded replay before exploration starts (short episodes: cheap)"""
+    drqn_iterations: int = 1200
     """collect-then-learn iterations of the DRQN"""
-    collect_episodes: int = 4
+    collect_episodes: int = 2
     """episodes per θ collected each iteration (all θ in lockstep)"""
     demo_episodes: int = 2
     """planner episodes per θ added to the replay each iteration (exploration aid: ε-greedy random walks
     almost never reach an injury within the horizon; Q-learning is off-policy, so they only add data)"""
-    grad_steps: int = 2
+    grad_steps: int = 4
     """gradient steps per iteration"""
-    batch_episodes: int = 16
+    batch_episodes: int = 8
     """replayed episodes per θ per gradient step"""
     replay_episodes: int = 1000
     """replay capacity in episodes per θ"""
-    lr: float = 1e-3
+    lr: float = 3e-3
     """Adam learning rate of the DRQN"""
     n_step: int = 5
-    """n of the n-step TD targets"""
-    tau: float = 0.01
+    """n of the n-step TD targets (when lam is 0)"""
+    lam: float = 0.97
+    """λ of Peng's Q(λ) targets (0: n-step targets)"""
+    tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
-    eps_start: float = 1.0
+    eps_start: float = 0.3
     """ε of ε-greedy exploration at the start"""
     eps_end: float = 0.05
     """ε after the decay"""
@@ -80,9 +88,9 @@ class TrainConfig:
     """fraction of the iterations over which ε decays linearly"""
     predictor_episodes: int = 800
     """trajectories of π_θ per θ for the predictor"""
-    predictor_steps: int = 1500
+    predictor_steps: int = 600
     """gradient steps of the predictor"""
-    predictor_batch: int = 32
+    predictor_batch: int = 16
     """episodes per θ per predictor step"""
     predictor_lr: float = 3e-3
     """Adam learning rate of the predictor"""
@@ -105,9 +113,9 @@ class TrainConfig:
 
 
 PRESETS: dict[str, TrainConfig] = {
-    "quick": TrainConfig(preset="quick", drqn_iterations=150, collect_episodes=4, grad_steps=1, batch_episodes=8,
-                         replay_episodes=300, predictor_episodes=64, predictor_steps=100, predictor_batch=16,
-                         eval_episodes=16, checkpoint_every_s=20.0),
+    "quick": TrainConfig(preset="quick", pretrain_episodes=8, pretrain_steps=60, drqn_iterations=40, grad_steps=2,
+                         replay_episodes=200, predictor_episodes=32, predictor_steps=60, predictor_batch=8,
+                         eval_episodes=8, checkpoint_every_s=20.0),
     "full": TrainConfig(preset="full"),
 }
 
@@ -208,8 +216,8 @@ class Replay:
 
     def __init__(self, n_theta: int, capacity: int, horizon: int):
         self.capacity, self.size, self.ptr = capacity, 0, 0
-        self.z = torch.zeros((n_theta, capacity, horizon + 1), dtype=torch.int64)
-        self.actions = torch.zeros((n_theta, capacity, horizon), dtype=torch.int64)
+        self.z = torch.zeros((n_theta, capacity, horizon + 1), dtype=torch.int16)
+        self.actions = torch.zeros((n_theta, capacity, horizon), dtype=torch.int8)
         self.rewards = torch.zeros((n_theta, capacity, horizon))
         self.length = torch.zeros((n_theta, capacity), dtype=torch.int64)
         self.terminated = torch.zeros((n_theta, capacity), dtype=torch.bool)
@@ -217,8 +225,8 @@ class Replay:
     def add(self, ep: Episodes) -> None:
         n = ep.z.shape[1]
         idx = (self.ptr + np.arange(n)) % self.capacity
-        self.z[:, idx] = torch.from_numpy(ep.z)
-        self.actions[:, idx] = torch.from_numpy(ep.actions)
+        self.z[:, idx] = torch.from_numpy(ep.z.astype(np.int16))
+        self.actions[:, idx] = torch.from_numpy(ep.actions.astype(np.int8))
         self.rewards[:, idx] = torch.from_numpy(ep.rewards)
         self.length[:, idx] = torch.from_numpy(ep.length)
         self.terminated[:, idx] = torch.from_numpy(ep.terminated)
@@ -231,7 +239,7 @@ class Replay:
         rows = torch.arange(self.z.shape[0])[:, None]
         length = self.length[rows, idx]
         t = int(length.max())
-        return (self.z[rows, idx, : t + 1], self.actions[rows, idx, :t], self.rewards[rows, idx, :t], length,
+        return (self.z[rows, idx, : t + 1].long(), self.actions[rows, idx, :t].long(), self.rewards[rows, idx, :t], length,
                 self.terminated[rows, idx])
 
     def state_dict(self) -> dict:
@@ -248,8 +256,9 @@ class Replay:
 # losses
 
 
-def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, n_step: int) -> torch.Tensor:
-    """Per-θ Huber loss [Θ] of n-step Double-DQN targets on replayed whole episodes."""
+def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, n_step: int, lam: float = 0.0) -> torch.Tensor:
+    """Per-θ Huber loss [Θ] of Double-DQN targets on replayed whole episodes: Peng's Q(λ) returns
+    when ``lam`` > 0 (rewards reach the start of an episode in one update), else n-step returns."""
     z, actions, rewards, length, terminated = batch
     t = actions.shape[-1]
     q, _ = drqn(z)  # [Θ, B, T+1, A]
@@ -259,6 +268,19 @@ def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, n_step: int) -> torch
     k = torch.arange(t)
     len_ = length[..., None]  # [Θ, B, 1]
     valid = k < len_
+    if lam > 0:
+        with torch.no_grad():
+            v = q_target.gather(-1, q.detach().argmax(-1, keepdim=True))[..., 0]  # [Θ, B, T+1] Double DQN
+            g = torch.zeros_like(v[..., 0])
+            ys = []
+            for i in range(t - 1, -1, -1):
+                at_end = (i + 1) == length
+                v_next = torch.where(at_end & terminated, 0.0, v[..., i + 1])
+                g = rewards[..., i] + gamma * torch.where(at_end, v_next, (1 - lam) * v_next + lam * g)
+                ys.append(g)
+            y = torch.stack(ys[::-1], dim=-1)
+        huber = F.smooth_l1_loss(q_sa, y, reduction="none")
+        return (huber * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
     ret = torch.zeros_like(q_sa)
     for i in range(n_step):
         idx = k + i
@@ -309,7 +331,7 @@ def _epsilon(config: TrainConfig, it: int) -> float:
 
 def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
     return {"n_theta": scenario.n_theta, "n_cells": scenario.world.n_free, "hidden": config.hidden,
-            "head_hidden": config.head_hidden}
+            "head_hidden": config.head_hidden, "predictor_hidden": config.predictor_hidden}
 
 
 def resolved_config(scenario: Scenario, config: TrainConfig) -> dict:
@@ -323,6 +345,11 @@ def resolved_config(scenario: Scenario, config: TrainConfig) -> dict:
 def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """Train a bank for ``scenario`` into folder ``out`` (weights, bank.json, curves.parquet,
     checkpoint.pt). ``resume`` continues from ``out``'s checkpoint. Returns ``out``."""
+    with flush_denormal():
+        return _train(scenario, out, config, resume, progress)
+
+
+def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, progress: bool) -> Path:
     from tqdm import tqdm
 
     out = Path(out)
@@ -372,6 +399,24 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
 
     # 1. behaviour model: DRQN by RL under every θ at once
     drqn.train()
+
+    def learn(rng) -> np.ndarray:
+        per_theta = td_loss(drqn, target, replay.sample(config.batch_episodes, rng), scenario.gamma, config.n_step,
+                            config.lam)
+        opt.zero_grad(set_to_none=True)
+        per_theta.sum().backward()
+        opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(target.parameters()), list(drqn.parameters()), config.tau)
+        return per_theta.detach().numpy()
+
+    if it0 == 0 and config.pretrain_steps > 0:
+        # seed the replay with planner episodes and learn from them before exploring
+        rng = _rng(config.seed, 0)
+        replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.pretrain_episodes, rng))
+        for _ in tqdm(range(config.pretrain_steps), desc=f"drqn seed {scenario.name}", unit="step",
+                      disable=not progress):
+            learn(rng)
     with tqdm(total=config.drqn_iterations, initial=it0, desc=f"drqn {scenario.name}", unit="it",
               disable=not progress) as bar:
         for it in range(it0, config.drqn_iterations):
@@ -380,15 +425,7 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
             episodes = run_episodes(scenario, drqn_policy(drqn, "epsilon", rng, epsilon=eps), config.collect_episodes, rng)
             replay.add(episodes)
             replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.demo_episodes, rng))
-            losses = []
-            for _ in range(config.grad_steps):
-                per_theta = td_loss(drqn, target, replay.sample(config.batch_episodes, rng), scenario.gamma, config.n_step)
-                opt.zero_grad(set_to_none=True)
-                per_theta.sum().backward()
-                opt.step()
-                with torch.no_grad():
-                    torch._foreach_lerp_(list(target.parameters()), list(drqn.parameters()), config.tau)
-                losses.append(per_theta.detach().numpy())
+            losses = [learn(rng) for _ in range(config.grad_steps)]
             ret = episodes.returns().mean(1)
             curves["drqn"].append(np.stack([np.full_like(ret, it), ret, np.mean(losses, 0), np.full_like(ret, eps)]))
             bar.update(1)
@@ -411,7 +448,7 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
         for step in range(pstep0, config.predictor_steps):
             rng = _rng(config.seed, 3, step)
             for g in popt.param_groups:
-                g["lr"] = config.predictor_lr * 0.5 * (1 + np.cos(np.pi * step / config.predictor_steps))
+                g["lr"] = float(config.predictor_lr * 0.5 * (1 + np.cos(np.pi * step / config.predictor_steps)))
             ce, mse, bce = predictor_losses(predictor, data.sample(config.predictor_batch, rng), cells_rc)
             popt.zero_grad(set_to_none=True)
             (ce + config.paper_weight * mse + bce).sum().backward()

@@ -39,6 +39,7 @@ class PaperExperiment:
 
 
 def _record(scenario, agent_name: str, eta: float | None, thetas, episodes: int, seed: int, out: Path, config: dict):
+    import inference.learned  # noqa: F401  registers the drqn agent
     from recorder import make_agent, read, record
 
     agent = make_agent(agent_name, scenario, eta)
@@ -128,7 +129,7 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     R.write_results(ablation, out / "results_eta.parquet")
     for m in exp.eta_methods:
         by = M.p_true_by_step(ablation.filter(pl.col(R.METHOD) == m), by=(R.METHOD, R.ETA))
-        figures[f"fig5_{m}"] = F.fig_eta(by, out / f"fig5_eta_{m}.png")
+        figures[f"fig5_{m}"] = F.fig_eta(by, out / f"fig5_eta_{m}.png", title=f"Ablation of the Boltzmann η: {m}")
     sections.append(("Fig. 5: η at inference", markdown_table(M.headline(ablation, by=(R.METHOD, R.ETA)))))
 
     grid_frames = []
@@ -142,7 +143,8 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     R.write_results(grid_results, out / "results_eta_grid.parquet")
     grid = M.headline(grid_results, by=(R.METHOD, "human_eta", R.ETA))
     for m in exp.grid_methods:
-        figures[f"grid_{m}"] = F.fig_eta_grid(grid.filter(pl.col(R.METHOD) == m), out / f"fig5_eta_grid_{m}.png")
+        figures[f"grid_{m}"] = F.fig_eta_grid(grid.filter(pl.col(R.METHOD) == m), out / f"fig5_eta_grid_{m}.png",
+                                              title=f"{m}: mean P(true θ), steps 1-100")
     sections.append(("Simulated human's η × model's η", markdown_table(grid)))
     timings["eta"] = time.perf_counter() - t
 

@@ -57,5 +57,14 @@ def tiny_recordings(tmp_path_factory, tiny) -> list[Path]:
     return record(tiny, make_agent("planner", tiny), list(range(tiny.n_theta)), 3, 7, out, {"test": True})
 
 
+@pytest.fixture(scope="session")
+def tiny_bank(tmp_path_factory, tiny):
+    """A bank trained on the tiny scenario with the quick preset."""
+    from inference.train import preset, train
+
+    out = tmp_path_factory.mktemp("tiny_bank")
+    return train(tiny, out, preset("quick", seed=1), progress=False)
+
+
 def rng(seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(seed)

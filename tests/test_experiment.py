@@ -19,7 +19,7 @@ def png_size(path):
 @pytest.fixture(scope="module")
 def quick_experiment(tmp_path_factory):
     out = tmp_path_factory.mktemp("experiment")
-    assert main(["experiment", "paper", "--quick", "--methods", "exact", "--out", str(out), "--seed", "3"]) == 0
+    assert main(["experiment", "paper", "--quick", "--out", str(out), "--seed", "3"]) == 0
     return out
 
 
@@ -34,25 +34,32 @@ def test_quick_paper_experiment_writes_results_figures_and_report(quick_experime
     assert sorted(eta[R.ETA].unique().to_list()) == [0.001, 0.01, 0.1, 1.0, 10.0, 100.0]
     grid = pl.read_parquet(out / "results_eta_grid.parquet")
     assert grid.select("human_eta", R.ETA).unique().height == 36
-    for name in ("fig1_trajectory_exact", "fig3_cells", "fig4_p_true", "fig5_eta_exact", "fig5_eta_grid_exact"):
+    assert set(main_results[R.METHOD]) == {"exact", "learned", "trajectory", "supervised"}
+    for name in ("fig1_trajectory_exact", "fig1_trajectory_learned", "fig3_cells", "fig4_p_true", "fig5_eta_exact",
+                 "fig5_eta_learned", "fig5_eta_grid_exact"):
         w, h = png_size(out / f"{name}.png")
         assert w > 300 and h > 200
     assert png_size(out / "fig3_cells.png")[0] > 3 * png_size(out / "fig3_cells.png")[1]  # five panels side by side
     report = (out / "report.md").read_text()
-    for fig in ("fig1_trajectory_exact.png", "fig3_cells.png", "fig4_p_true.png", "fig5_eta_exact.png"):
+    for fig in ("fig1_trajectory_learned.png", "fig3_cells.png", "fig4_p_true.png", "fig5_eta_learned.png"):
         assert f"]({fig})" in report
-    assert "Runtime:" in report and "seeds" in report and "| exact |" in report
+    assert "Runtime:" in report and "seeds" in report
+    for method in ("exact", "learned", "trajectory", "supervised"):
+        assert f"| {method} |" in report
     assert (out / "fig1.rrd").stat().st_size > 1000
 
 
 def test_sharper_model_eta_identifies_theta_better(quick_experiment):
-    """On planner trajectories (η = 10), the exact filter at η = 10 beats η = 0.001."""
+    """On planner trajectories (η = 10) the exact filter at η = 10 beats η = 0.001 by far; the learned
+    method gains too (less: at η → 0 it is the trajectory baseline, whose predictor learnt from π_θ)."""
     from analysis import metrics as M
 
     eta = pl.read_parquet(quick_experiment / "results_eta.parquet")
     table = M.headline(eta, by=(R.METHOD, R.ETA))
-    by_eta = dict(zip(table[R.ETA], table["mean_p_true_1_100"]))
-    assert by_eta[10.0] > by_eta[0.001] + 0.2
+    for method, margin in (("exact", 0.2), ("learned", 0.0)):
+        t = table.filter(pl.col(R.METHOD) == method)
+        by_eta = dict(zip(t[R.ETA], t["mean_p_true_1_100"]))
+        assert by_eta[10.0] > by_eta[0.001] + margin, method
 
 
 def test_report_command_rebuilds_figures_from_results(quick_experiment, tmp_path):

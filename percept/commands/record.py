@@ -47,6 +47,10 @@ def run(config: Config) -> int:
 
     scenario = load_scenario(config.scenario)
     try:
+        import inference.learned  # noqa: F401  registers the drqn agent; its bank loads only if asked for
+    except ImportError:
+        pass
+    try:
         thetas = parse_theta_list(config.theta, scenario)
         agent = make_agent(config.agent, scenario, config.eta)
     except ValueError as e:

@@ -1,0 +1,77 @@
+"""Quality of the learned method against the exact filter on recordings the models never saw.
+
+For planner and drqn recordings of a scenario (10 per θ, a seed unused in training), prints the mean
+over steps 1..100 of the average true-θ probability (a finished episode's last posterior carried to
+step 100) for `exact` and `learned` with both likelihoods, and their ratios; and the bank's greedy
+DRQN / planner return ratio per θ. Usage: python benchmarks/learned_quality.py [--bank DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from inference import run_batch
+from inference.bank import load_bank
+from inference.methods import make_method
+from recorder import load_scenario, make_agent, read, record
+
+
+def mean_p_true(traces, horizon: int) -> float:
+    """Mean over steps 1..horizon of the average over recordings of P(true θ), carrying each
+    finished episode's last posterior forward."""
+    curves = []
+    for tr in traces:
+        p = tr.posterior[:, tr.episode.ground_truth.theta]
+        padded = np.concatenate([p, np.full(max(0, horizon + 1 - len(p)), p[-1])])[: horizon + 1]
+        curves.append(padded[1:])
+    return float(np.mean(curves))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--scenario", default="rescue")
+    parser.add_argument("--bank", type=Path, default=None, help="bank folder (default: the shipped one)")
+    parser.add_argument("--episodes", type=int, default=10, help="recordings per θ and agent")
+    parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
+    parser.add_argument("--use-actions", action="store_true")
+    parser.add_argument("--xi", type=float, nargs="*", default=[None], help="ξ values of the paper likelihood to try")
+    parser.add_argument("--agents", nargs="*", default=["planner", "drqn"])
+    args = parser.parse_args()
+    scenario = load_scenario(args.scenario)
+    bank = load_bank(args.bank, scenario)
+    m = bank.meta["metrics"]
+    ratio = np.array(m["greedy_return_ratio"])
+    print(f"bank {bank.path} (preset {bank.meta['train_config']['preset']}, default likelihood {bank.likelihood})")
+    print(f"greedy DRQN / planner mean return per θ: min {ratio.min():.3f} mean {ratio.mean():.3f} "
+          f"(θ below 0.9: {np.flatnonzero(ratio < 0.9).tolist()})")
+    thetas = list(range(scenario.n_theta))
+    with tempfile.TemporaryDirectory() as tmp:
+        for agent_name in args.agents:
+            agent = make_agent(agent_name, scenario, bank=args.bank) if agent_name == "drqn" else make_agent(agent_name, scenario)
+            paths = record(scenario, agent, thetas, args.episodes, args.seed, Path(tmp) / agent_name, {"benchmark": True})
+            episodes = [read(p) for p in paths]
+            blind = [ep.without_ground_truth() for ep in episodes]
+            scores = {}
+            variants = [("exact", {}), ("learned/categorical", {"likelihood": "categorical"})]
+            variants += [(f"learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
+                         for xi in args.xi]
+            for name, kwargs in variants:
+                method = make_method(name.split("/")[0], scenario, bank=args.bank, **kwargs)
+                t0 = time.perf_counter()
+                traces = run_batch(method, blind, use_actions=args.use_actions)
+                for tr, ep in zip(traces, episodes, strict=True):
+                    object.__setattr__(tr, "episode", ep)
+                scores[name] = mean_p_true(traces, scenario.horizon)
+                print(f"  {agent_name:7s} {name:20s} mean P(true θ) steps 1..{scenario.horizon}: {scores[name]:.4f}"
+                      f"  ({time.perf_counter() - t0:.1f} s for {len(paths)} recordings)")
+            for name, _ in variants[1:]:
+                print(f"  {agent_name:7s} {name:20s} ratio to exact: {scores[name] / scores['exact']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

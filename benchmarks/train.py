@@ -1,0 +1,36 @@
+"""Wall time of the training presets on this machine: `quick` (tests; budget 60 s) and `full` (the
+shipped bank; budget 15 min). Usage: python benchmarks/train.py [--scenario rescue] [--skip-full]"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from inference.bank import META_FILE
+from inference.train import preset, train
+from recorder import load_scenario
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--scenario", default="rescue")
+    parser.add_argument("--skip-full", action="store_true", help="time only the quick preset")
+    args = parser.parse_args()
+    scenario = load_scenario(args.scenario)
+    names = ["quick"] if args.skip_full else ["quick", "full"]
+    for name in names:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            train(scenario, Path(tmp), preset(name), progress=False)
+            wall = time.perf_counter() - t0
+            m = json.loads((Path(tmp) / META_FILE).read_text())["metrics"]
+        budget = 60 if name == "quick" else 900
+        print(f"{name:6s} {scenario.name}: {wall:6.1f} s (budget {budget} s){'' if wall <= budget else '  OVER BUDGET'}; "
+              f"greedy/planner return per θ min {m['greedy_return_ratio_min']:.2f} mean {m['greedy_return_ratio_mean']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,54 @@
+"""Train a model bank: the DRQN behaviour models and LSTM observation predictors of every
+configuration θ of a scenario, as one batched ensemble (the paper's section IV), then the
+``supervised`` baseline's classifier on trajectories of the bank's own behaviour models."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HELP = "train the learned method's model bank (DRQN + LSTM predictor per configuration)"
+
+
+@dataclass(frozen=True)
+class Config:
+    scenario: str = "rescue"
+    """shipped scenario name or path to a scenario TOML file"""
+    out: Path = Path("models/rescue")
+    """bank folder to write (weights.safetensors, bank.json, curves.parquet, checkpoint.pt)"""
+    seed: int = 0
+    """seed of initialisation, exploration and the predictor's training data"""
+    preset: str = field(default="full", metadata={"choices": ("quick", "full")})
+    """training budget: quick (under a minute, for tests) or full (the shipped bank, under 15 minutes)"""
+    resume: bool = False
+    """continue an interrupted run from the checkpoint in --out"""
+
+
+def run(config: Config) -> int:
+    import json
+
+    from tqdm import tqdm
+
+    from inference.bank import BankError, META_FILE
+    from inference.supervised import is_trained_for, supervised_epochs, train_supervised_bank
+    from inference.train import preset, train
+    from recorder import load_scenario
+
+    from ..cli import CommandError
+
+    scenario = load_scenario(config.scenario)
+    train_config = preset(config.preset, seed=config.seed)
+    try:
+        out = train(scenario, config.out, train_config, resume=config.resume)
+    except BankError as e:
+        raise CommandError(str(e)) from None
+    # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget)
+    if not (config.resume and is_trained_for(out)):
+        epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"])
+        with tqdm(total=epochs, desc=f"supervised {scenario.name}", unit="epoch") as bar:
+            train_supervised_bank(out, scenario, seed=config.seed, progress=bar.update)
+    metrics = json.loads((out / META_FILE).read_text())["metrics"]
+    print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {config.preset}) to {out}/ "
+          f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
+          f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
+    return 0

@@ -1,0 +1,168 @@
+"""The learned method: batched ensembles against a per-θ reference, model banks, training, inference."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from inference import run_batch
+from inference.bank import META_FILE, WEIGHTS_FILE, BankError, load_bank
+from inference.methods import make_method
+from inference.models import DRQN, NO_ACTION, Predictor, take_members
+from inference.train import preset, train
+from recorder import make_agent, parse_scenario, read, record
+
+from conftest import TINY
+
+
+class ReferenceLSTM(nn.Module):
+    """One member of an ensemble LSTM as a plain nn.LSTM over one-hot inputs."""
+
+    def __init__(self, lstm, member: int):
+        super().__init__()
+        n_in, four_h = lstm.w_x.shape[1:]
+        self.n_in = n_in
+        self.lstm = nn.LSTM(n_in, four_h // 4, batch_first=True)
+        with torch.no_grad():
+            self.lstm.weight_ih_l0.copy_(lstm.w_x[member].T)
+            self.lstm.weight_hh_l0.copy_(lstm.w_h[member].T)
+            self.lstm.bias_ih_l0.copy_(lstm.bias[member, 0])
+            self.lstm.bias_hh_l0.zero_()
+
+    def forward(self, z):
+        out, _ = self.lstm(nn.functional.one_hot(z, self.n_in).float())
+        return out
+
+
+def linear(ens, member, x):
+    return x @ ens.weight[member] + ens.bias[member, 0]
+
+
+def test_ensemble_matches_per_theta_reference():
+    """DRQN and predictor ensembles equal a plain per-θ loop of nn.LSTM + linear layers with the same weights."""
+    n_theta, n_cells, b, t = 3, 7, 2, 5
+    drqn, pred = DRQN(n_theta, n_cells, hidden=8, head_hidden=6, seed=3), Predictor(n_theta, n_cells, 8, 6, seed=3)
+    z = torch.randint(0, n_cells, (n_theta, b, t))
+    actions = torch.randint(0, 4, (n_theta, b, t))
+    with torch.no_grad():
+        q, _ = drqn(z)
+        h, _ = pred(z)
+        logits, mean = pred.heads(h, actions)
+        logits_all, _ = pred.heads(h)
+        end = pred.end_logit(h)
+        q_half, state = drqn(z[:, :, :2])  # explicit state: two calls equal one
+        q_rest, _ = drqn(z[:, :, 2:], state)
+        for m in range(n_theta):
+            hq = ReferenceLSTM(drqn.lstm, m)(z[m])
+            ref_q = linear(drqn.q, m, torch.relu(linear(drqn.fc, m, hq)))
+            assert torch.allclose(q[m], ref_q, atol=1e-5)
+            hp = ReferenceLSTM(pred.lstm, m)(z[m])
+            assert torch.allclose(h[m], hp, atol=1e-5)
+            feat = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][actions[m]])
+            assert torch.allclose(logits[m], linear(pred.categorical, m, feat), atol=1e-5)
+            assert torch.allclose(mean[m], linear(pred.mean, m, feat), atol=1e-5)
+            assert torch.allclose(end[m], linear(pred.end, m, hp)[..., 0], atol=1e-5)
+            feat_none = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][NO_ACTION])
+            assert torch.allclose(logits_all[m, :, :, NO_ACTION], linear(pred.categorical, m, feat_none), atol=1e-5)
+        assert torch.allclose(torch.cat([q_half, q_rest], dim=2), q, atol=1e-6)
+        picked = take_members(drqn, torch.tensor([2, 0, 2]))
+        q_picked, _ = picked(z[[2, 0, 2]])
+        assert torch.allclose(q_picked, q[[2, 0, 2]], atol=1e-6)
+
+
+def test_quick_preset_trains_a_complete_bank(tiny_bank, tiny):
+    """The quick preset on a 3×3 scenario with a three-option cell writes weights, metadata and curves."""
+    meta = json.loads((tiny_bank / META_FILE).read_text())
+    assert meta["scenario_sha256"] == tiny.sha256 and len(meta["thetas"]) == tiny.n_theta == 6
+    assert meta["train_config"]["preset"] == "quick" and meta["seed"] == 1 and meta["eta"] == tiny.eta
+    assert len(meta["metrics"]["greedy_return_ratio"]) == 6
+    import polars as pl
+
+    curves = pl.read_parquet(tiny_bank / "curves.parquet")
+    assert set(curves["phase"]) == {"drqn", "predictor"} and set(curves["theta"]) == set(range(6))
+
+
+def test_bank_round_trip(tiny_bank, tiny, tmp_path):
+    """Loading a saved bank restores every tensor and the metadata; resuming a finished run changes nothing."""
+    bank = load_bank(tiny_bank, tiny)
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_bank, copy)
+    train(tiny, copy, preset("quick", seed=1), resume=True, progress=False)
+    again = load_bank(copy, tiny)
+    for a, b in zip(bank.drqn.state_dict().values(), again.drqn.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(bank.predictor.state_dict().values(), again.predictor.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert bank.meta["thetas"] == again.meta["thetas"]
+
+
+def test_bank_for_another_scenario_is_an_error(tiny_bank):
+    """A bank trained on one scenario refuses another, naming bank.json and the scenario_sha256 field."""
+    other = parse_scenario(TINY.replace("injury = 5.0", "injury = 6.0"), origin="other.toml")
+    with pytest.raises(BankError, match=r"bank\.json: field 'scenario_sha256'"):
+        load_bank(tiny_bank, other)
+    with pytest.raises(BankError, match="scenario_sha256"):
+        make_method("learned", other, bank=tiny_bank)
+
+
+def test_corrupted_bank_is_an_error(tiny_bank, tiny, tmp_path):
+    """A truncated weights file or a corrupted bank.json is a BankError that names the file."""
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_bank, broken)
+    weights = broken / WEIGHTS_FILE
+    weights.write_bytes(weights.read_bytes()[:-100])
+    with pytest.raises(BankError, match=r"weights\.safetensors.*truncated or corrupted"):
+        load_bank(broken, tiny)
+    shutil.copy(tiny_bank / WEIGHTS_FILE, weights)
+    meta = broken / META_FILE
+    text = meta.read_text()
+    meta.write_text(text[: len(text) // 2])
+    with pytest.raises(BankError, match=r"bank\.json: not valid JSON"):
+        load_bank(broken, tiny)
+    d = json.loads(text)
+    del d["xi"]
+    meta.write_text(json.dumps(d))
+    with pytest.raises(BankError, match=r"bank\.json: field 'xi' is missing"):
+        load_bank(broken, tiny)
+
+
+@pytest.mark.parametrize("likelihood", ["categorical", "paper"])
+@pytest.mark.parametrize("use_actions", [False, True])
+def test_learned_posterior_is_normalised(tiny_bank, tiny, tiny_recordings, likelihood, use_actions):
+    """The learned posterior is a distribution over θ at every step, with and without recorded actions."""
+    method = make_method("learned", tiny, bank=tiny_bank, likelihood=likelihood)
+    episodes = [read(p).without_ground_truth() for p in tiny_recordings]
+    traces = run_batch(method, episodes, use_actions=use_actions)
+    for tr, ep in zip(traces, episodes, strict=True):
+        assert tr.posterior.shape == (ep.n_steps + 1, tiny.n_theta)
+        assert np.allclose(tr.posterior.sum(axis=1), 1.0) and (tr.posterior >= 0).all()
+        assert np.allclose(tr.action_probs.sum(axis=1), 1.0)
+
+
+def test_unknown_likelihood_is_an_error(tiny_bank, tiny):
+    """--likelihood accepts only categorical and paper."""
+    with pytest.raises(ValueError, match="likelihood"):
+        make_method("learned", tiny, bank=tiny_bank, likelihood="gaussian")
+
+
+def test_drqn_agent_records(tiny_bank, tiny, tmp_path):
+    """The drqn agent records readable episodes under every θ."""
+    agent = make_agent("drqn", tiny, bank=tiny_bank)
+    paths = record(tiny, agent, list(range(tiny.n_theta)), 2, 5, tmp_path, {"test": True})
+    assert len(paths) == 12
+    ep = read(paths[0])
+    assert ep.agent == "drqn" and ep.n_steps >= 1 and ep.actions is not None
+
+
+def test_train_command_smoke(tmp_path):
+    """`percept train --preset quick` on a scenario file writes a loadable bank."""
+    from percept.cli import main
+
+    scenario_file = tmp_path / "tiny.toml"
+    scenario_file.write_text(TINY)
+    out = tmp_path / "bank"
+    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2"]) == 0
+    assert load_bank(out, parse_scenario(TINY)).meta["seed"] == 2
