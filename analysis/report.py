@@ -58,12 +58,11 @@ def write_report(out: Path, title: str, sections: list[tuple[str, str]], figures
 
 def report_from_results(sources, out: Path) -> Path:
     """Figures and tables of any results parquet files (``percept report``)."""
-    lf = R.scan_results(sources)
-    frame = lf.collect()
+    lf = R.scan_results(sources)  # lazy: the statistics stream over the files
     out = Path(out)
-    figures = F.standard_figures(frame, out)
-    counts = frame.group_by(R.METHOD).agg(pl.col(R.RECORDING).n_unique().alias("recordings"),
-                                          pl.len().alias("rows")).sort(R.METHOD)
+    figures = F.standard_figures(lf, out)
+    counts = (lf.group_by(R.METHOD).agg(pl.col(R.RECORDING).n_unique().alias("recordings"), pl.len().alias("rows"))
+              .sort(R.METHOD).collect(engine="streaming"))
     preamble = "Inputs: " + ", ".join(f"`{s}`" for s in ([sources] if isinstance(sources, (str, Path)) else sources))
-    return write_report(out, "percept report", [("Inputs", markdown_table(counts)), *summary_sections(frame)],
+    return write_report(out, "percept report", [("Inputs", markdown_table(counts)), *summary_sections(lf)],
                         figures, preamble)

@@ -158,11 +158,19 @@ def test_drqn_agent_records(tiny_bank, tiny, tmp_path):
 
 
 def test_train_command_smoke(tmp_path):
-    """`percept train --preset quick` on a scenario file writes a loadable bank."""
+    """`percept train --preset quick` on a scenario file writes a loadable bank with its supervised
+    baseline, and the training curves to rerun on request."""
     from percept.cli import main
 
     scenario_file = tmp_path / "tiny.toml"
     scenario_file.write_text(TINY)
-    out = tmp_path / "bank"
-    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2"]) == 0
+    out, rrd = tmp_path / "bank", tmp_path / "curves.rrd"
+    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2",
+                 "--rrd", str(rrd)]) == 0
     assert load_bank(out, parse_scenario(TINY)).meta["seed"] == 2
+    import rerun as rr
+
+    paths = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream().to_chunks()}
+    for series in ("drqn/episode_return/theta00", "drqn/td_loss/theta05", "predictor/predictor_ce/theta03"):
+        assert f"/training/{series}" in paths, series
+    assert make_method("supervised", parse_scenario(TINY), bank=out).name == "supervised"

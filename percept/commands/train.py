@@ -22,6 +22,8 @@ class Config:
     """training budget: quick (under a minute, for tests) or full (the shipped bank, under 15 minutes)"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
+    rrd: Path | None = None
+    """also write the training curves (return, TD loss, predictor losses per θ) to this rerun .rrd file"""
 
 
 def run(config: Config) -> int:
@@ -47,6 +49,10 @@ def run(config: Config) -> int:
         epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"])
         with tqdm(total=epochs, desc=f"supervised {scenario.name}", unit="epoch") as bar:
             train_supervised_bank(out, scenario, seed=config.seed, progress=bar.update)
+    if config.rrd is not None:
+        from analysis.curves import write_curves_rrd
+
+        print(f"wrote training curves to {write_curves_rrd(out, config.rrd)} (open with: rerun {config.rrd})")
     metrics = json.loads((out / META_FILE).read_text())["metrics"]
     print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {config.preset}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
