@@ -105,9 +105,12 @@ class TrainConfig:
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
         for name in ("drqn_iterations", "collect_episodes", "grad_steps", "batch_episodes", "replay_episodes",
-                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step", "demo_episodes"):
+                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
+        for name in ("pretrain_episodes", "pretrain_steps", "demo_episodes"):  # 0 of all three: pure ε-greedy RL
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative")
         if self.eta is not None and self.eta < 0:
             raise ValueError("eta must be non-negative")
 
@@ -410,7 +413,7 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
             torch._foreach_lerp_(list(target.parameters()), list(drqn.parameters()), config.tau)
         return per_theta.detach().numpy()
 
-    if it0 == 0 and config.pretrain_steps > 0:
+    if it0 == 0 and config.pretrain_steps > 0 and config.pretrain_episodes > 0:
         # seed the replay with planner episodes and learn from them before exploring
         rng = _rng(config.seed, 0)
         replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.pretrain_episodes, rng))
@@ -424,7 +427,8 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
             eps = _epsilon(config, it)
             episodes = run_episodes(scenario, drqn_policy(drqn, "epsilon", rng, epsilon=eps), config.collect_episodes, rng)
             replay.add(episodes)
-            replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.demo_episodes, rng))
+            if config.demo_episodes:
+                replay.add(run_episodes(scenario, planner_policy(scenario, eta, rng), config.demo_episodes, rng))
             losses = [learn(rng) for _ in range(config.grad_steps)]
             ret = episodes.returns().mean(1)
             curves["drqn"].append(np.stack([np.full_like(ret, it), ret, np.mean(losses, 0), np.full_like(ret, eps)]))

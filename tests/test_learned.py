@@ -85,6 +85,22 @@ def test_quick_preset_trains_a_complete_bank(tiny_bank, tiny):
     assert set(curves["phase"]) == {"drqn", "predictor"} and set(curves["theta"]) == set(range(6))
 
 
+def test_pure_rl_without_demonstrations(tiny, tmp_path):
+    """With no planner episodes in the replay (pretrain and demos 0) the DRQN learns from ε-greedy data
+    alone; the choice is recorded in the bank, and negative counts are refused."""
+    config = preset("quick", seed=4, pretrain_episodes=0, pretrain_steps=0, demo_episodes=0, drqn_iterations=6,
+                    predictor_steps=4)
+    train(tiny, tmp_path / "bank", config, progress=False)
+    meta = json.loads((tmp_path / "bank" / META_FILE).read_text())
+    assert meta["train_config"]["demo_episodes"] == 0 and meta["train_config"]["pretrain_steps"] == 0
+    import polars as pl
+
+    drqn_steps = pl.read_parquet(tmp_path / "bank" / "curves.parquet").filter(pl.col("phase") == "drqn")["step"]
+    assert sorted(set(drqn_steps)) == list(range(6))
+    with pytest.raises(ValueError, match="demo_episodes"):
+        preset("quick", demo_episodes=-1)
+
+
 def test_bank_round_trip(tiny_bank, tiny, tmp_path):
     """Loading a saved bank restores every tensor and the metadata; resuming a finished run changes nothing."""
     bank = load_bank(tiny_bank, tiny)

@@ -269,3 +269,42 @@ def test_live_view_logs_strictly(rescue, tmp_path):
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows["/recordings/ep/posterior"] == 3 and rows["/recordings/ep/next_action"] == 3
     assert "/recordings/ep/marginals/cell1/wall" in rows and rows["/recordings/ep/actions"] == 3
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # `rerun --save` streams without one
+def test_live_view_streams_to_a_viewer_at_connect(tmp_path):
+    """`--live exact --connect URL` reaches a real rerun gRPC server (a headless `rerun --save`, standing in
+    for the experimenter's viewer): what it received holds the posterior of every step played."""
+    port, saved = _free_port(), tmp_path / "received.rrd"
+    server = pexpect.spawn(sys.executable, ["-m", "rerun", "--port", str(port), "--save", str(saved)],
+                           encoding="utf-8", timeout=20)
+    try:
+        server.expect("Listening for gRPC connections")
+        child = spawn(tmp_path, "--theta", "5", "--seed", "1", "--live", "exact",
+                      "--connect", f"rerun+http://127.0.0.1:{port}/proxy")
+        child.expect("step 0/100")
+        for key in (DOWN, RIGHT, "d"):
+            child.send(key)
+        wait_steps(lambda: recordings(tmp_path), 3)
+        child.send("q")
+        child.expect(r"live updates \(exact\): median")
+        assert finish(child) == 0
+    finally:
+        time.sleep(0.5)  # let the server write what it received before it stops
+        server.kill(signal.SIGINT)
+        server.expect(pexpect.EOF)
+    [path] = recordings(tmp_path)
+    from rerun.chunk import RrdReader
+
+    chunks = [c for c in RrdReader(saved).stream().to_chunks()
+              if str(c.entity_path) == f"/recordings/{path.stem}/posterior"]
+    steps = sorted(s for c in chunks if not c.is_static for s in c.to_record_batch().column("step").to_pylist())
+    assert steps == [0, 1, 2, 3], steps
