@@ -44,7 +44,7 @@ def _mean_band(col: str, name: str) -> list[pl.Expr]:
 def p_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
     """Mean P(true θ) at each step with a 95 % confidence band (normal approximation): Fig. 4."""
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
-            .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).collect(engine="streaming"))
+            .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).pipe(R.collect))
 
 
 def mean_p_true(frame, steps: Sequence[int], by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
@@ -57,9 +57,13 @@ def headline(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R
     wide = (mean_p_true(frame, steps, by)
             .with_columns(pl.format("p_true@{}", pl.col(R.STEP)).alias("_col"))
             .pivot(on="_col", index=list(by), values="mean_p_true"))
-    overall = (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
-               .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).collect(engine="streaming"))
-    return wide.join(overall, on=list(by)).sort(*by)
+    return wide.join(mean_p_true_1_100(frame, by), on=list(by)).sort(*by)
+
+
+def mean_p_true_1_100(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Mean P(true θ) over steps 1..100 per group (column ``mean_p_true_1_100``): the headline's summary figure."""
+    return (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
+            .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).sort(*by).pipe(R.collect))
 
 
 def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
@@ -72,14 +76,14 @@ def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str
             .filter(pl.col("_p").is_not_null())
             .with_columns(pl.col("cell").str.extract(r"^cell(\d+)_p_true$"))
             .group_by(*by, "cell", R.STEP).agg(pl.col("_p").mean().alias("mean_p_true_option"))
-            .sort(*by, "cell", R.STEP).collect(engine="streaming"))
+            .sort(*by, "cell", R.STEP).pipe(R.collect))
 
 
 def map_accuracy(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
     """Fraction of recordings whose MAP θ is the true θ at each of ``steps``."""
     return (at_steps(frame, steps).filter(pl.col(R.THETA_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg((pl.col(R.THETA_MAP) == pl.col(R.THETA_TRUE)).mean().alias("map_accuracy"))
-            .sort(*by, R.STEP).collect(engine="streaming"))
+            .sort(*by, R.STEP).pipe(R.collect))
 
 
 def calibration(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,),
@@ -89,7 +93,7 @@ def calibration(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] =
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by, R.STEP)
             .agg(brier.mean().alias("brier"), (-pl.col(R.P_TRUE).clip(lower_bound=eps).log()).mean().alias("log_loss"))
-            .sort(*by, R.STEP).collect(engine="streaming"))
+            .sort(*by, R.STEP).pipe(R.collect))
 
 
 def action_prediction(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
@@ -100,4 +104,4 @@ def action_prediction(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
             .agg(pl.col(R.P_ACTION).clip(lower_bound=1e-12).log().mean().alias("action_log_lik"),
                  (pl.col(R.ACTION_PROBS).arr.arg_max().cast(pl.Int64) == pl.col(R.ACTION)).mean().alias("action_accuracy"),
                  pl.len().alias("steps"))
-            .sort(*by).collect(engine="streaming"))
+            .sort(*by).pipe(R.collect))

@@ -110,6 +110,11 @@ def write_results(frame: pl.DataFrame, path: str | Path) -> Path:
     return path
 
 
+def collect(query: pl.LazyFrame) -> pl.DataFrame:
+    """Run a query over results on polars' streaming engine, so scanned files need not fit in memory."""
+    return query.collect(engine="streaming")
+
+
 def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
     """Lazily scan results: a parquet file, a folder of them, a glob, or a list of any of these."""
     sources = [source] if isinstance(source, (str, Path)) else list(source)

@@ -114,9 +114,9 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     figures["fig3"] = F.fig_cells(M.cell_true_by_step(main), out / "fig3_cells.png")
     for title, body in summary_sections(main):
         sections.append((f"{title}: {len(episodes)} trajectories", body))
-    per_theta = (M.at_steps(main, range(1, 101)).group_by(R.METHOD, R.THETA_TRUE)
-                 .agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).collect()
-                 .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_1_100").sort(R.THETA_TRUE))
+    per_theta = (M.mean_p_true_1_100(main, by=(R.METHOD, R.THETA_TRUE))
+                 .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_1_100")
+                 .select(R.THETA_TRUE, *exp.methods).sort(R.THETA_TRUE))
     sections.append(("Mean P(true θ) over steps 1-100, per configuration", markdown_table(per_theta)))
     timings["main"] = time.perf_counter() - t
 
