@@ -64,5 +64,6 @@ def report_from_results(sources, out: Path) -> Path:
     counts = (lf.group_by(R.METHOD).agg(pl.col(R.RECORDING).n_unique().alias("recordings"), pl.len().alias("rows"))
               .sort(R.METHOD).pipe(R.collect))
     preamble = "Inputs: " + ", ".join(f"`{s}`" for s in ([sources] if isinstance(sources, (str, Path)) else sources))
-    return write_report(out, "percept report", [("Inputs", markdown_table(counts)), *summary_sections(lf)],
-                        figures, preamble)
+    provenance = markdown_table(R.provenance_table(sources))
+    return write_report(out, "percept report", [("Inputs", markdown_table(counts)), ("Provenance", provenance),
+                                                *summary_sections(lf)], figures, preamble)

@@ -3,10 +3,18 @@
 The column names are this module's constants; every consumer (figures, reports, tests) uses them.
 Ground truth enters here, for scoring only: ``theta_true``, ``p_true`` and the per-cell
 ``cellN_p_true`` columns are null for recordings without it.
+
+A results file carries its provenance: the columns ``bank``, ``bank_sha256`` and ``likelihood`` say
+which model produced each row, and the parquet key-value metadata (:data:`PROVENANCE_KEYS`) holds
+percept's version, the command line, the resolved command config and one entry per inference run.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
+import json
+import shlex
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -33,6 +41,26 @@ ACTION = "action"
 ACTION_PROBS = "action_probs"
 P_ACTION = "p_action"
 USE_ACTIONS = "use_actions"
+BANK = "bank"
+BANK_SHA = "bank_sha256"
+LIKELIHOOD = "likelihood"
+ENDED = "ended"
+
+# string columns stored as categoricals: open-ended (an Enum's fixed categories would differ from file
+# to file, and polars refuses to scan such files together)
+CATEGORICAL_COLUMNS = (METHOD, AGENT)
+# what identifies one posterior trace (the same recording can be replayed by several methods and η)
+TRACE_COLUMNS = (RECORDING, METHOD, ETA, USE_ACTIONS)
+# what identifies one inference run in the provenance metadata
+RUN_KEY = (SCENARIO, SCENARIO_SHA, METHOD, ETA, USE_ACTIONS, LIKELIHOOD, BANK, BANK_SHA)
+
+# parquet key-value metadata of a results file
+META_VERSION = "percept.version"
+META_COMMAND = "percept.command"
+META_CREATED = "percept.created_at"
+META_CONFIG = "percept.config"
+META_RUNS = "percept.runs"
+PROVENANCE_KEYS = (META_VERSION, META_COMMAND, META_CREATED, META_CONFIG, META_RUNS)
 
 
 def cell_p_true_column(label: str) -> str:
@@ -40,8 +68,11 @@ def cell_p_true_column(label: str) -> str:
     return f"cell{label}_p_true"
 
 
-def traces_to_frame(traces: Sequence, eta: float | None = None, use_actions: bool = False) -> pl.DataFrame:
-    """Flatten :class:`~inference.Trace` objects (one scenario) into the results table."""
+def traces_to_frame(traces: Sequence, eta: float | None = None, use_actions: bool = False,
+                    provenance: dict | None = None) -> pl.DataFrame:
+    """Flatten :class:`~inference.Trace` objects (one scenario) into the results table.
+    ``provenance`` (see :func:`inference.methods.method_provenance`) fills the ``bank``,
+    ``bank_sha256`` and ``likelihood`` columns; they are null without it."""
     if not traces:
         return pl.DataFrame()
     scenario = traces[0].episode.scenario
@@ -97,17 +128,77 @@ def traces_to_frame(traces: Sequence, eta: float | None = None, use_actions: boo
         p = marg[np.arange(rows), col + true_digits[:, j]]
         frame = frame.with_columns(pl.Series(cell_p_true_column(label), np.where(has_truth, p, np.nan)).fill_nan(None))
         col += len(options)
-    frame = frame.with_columns(pl.lit(eta, dtype=pl.Float64).alias(ETA), pl.lit(use_actions).alias(USE_ACTIONS))
+    provenance = provenance or {}
+    frame = frame.with_columns(pl.lit(eta, dtype=pl.Float64).alias(ETA), pl.lit(use_actions).alias(USE_ACTIONS),
+                               *(pl.lit(provenance.get(c), dtype=pl.String).alias(c) for c in (BANK, BANK_SHA, LIKELIHOOD)))
     assert frame[POSTERIOR].dtype == pl.Array(pl.Float64, n_theta)
-    return per_rec.join(frame, on="_i").drop("_i")
+    return with_categoricals(per_rec.join(frame, on="_i").drop("_i"))
 
 
-def write_results(frame: pl.DataFrame, path: str | Path) -> Path:
-    """Write the results table to parquet (zstd)."""
+def with_categoricals(frame: pl.DataFrame | pl.LazyFrame):
+    """``method`` and ``agent`` as categorical columns (any other columns unchanged)."""
+    names = frame.collect_schema().names()
+    return frame.with_columns(pl.col(c).cast(pl.String).cast(pl.Categorical) for c in CATEGORICAL_COLUMNS if c in names)
+
+
+def provenance_metadata(frame: pl.DataFrame, config: dict | None = None) -> dict[str, str]:
+    """The parquet key-value metadata of ``frame``: percept's version, the command line, the time,
+    the resolved command ``config`` (JSON) and the inference runs in the frame (JSON list: one per
+    distinct scenario, method, η, use_actions, likelihood, bank and bank sha256, with its counts of
+    recordings and rows)."""
+    from recorder._version import __version__
+
+    key = [c for c in RUN_KEY if c in frame.columns]
+    runs = []
+    if key and RECORDING in frame.columns:
+        runs = (frame.group_by(key).agg(pl.col(RECORDING).n_unique().alias("recordings"), pl.len().alias("rows"))
+                .with_columns(pl.col(c).cast(pl.String) for c in CATEGORICAL_COLUMNS if c in key)
+                .sort(key, nulls_last=True).to_dicts())
+    return {
+        META_VERSION: __version__,
+        META_COMMAND: shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else "",
+        META_CREATED: _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        META_CONFIG: json.dumps(config or {}, sort_keys=True, default=str),
+        META_RUNS: json.dumps(runs, default=str),
+    }
+
+
+def fill_to_horizon(frame: pl.DataFrame | pl.LazyFrame, horizon: int) -> pl.DataFrame:
+    """The results with every trace carried forward to step ``horizon``: a finished episode's last
+    row repeated at each later step, with the boolean column ``ended`` True on those copies (step >
+    ``n_steps``) and False on recorded steps. A plain ``group_by("method", "step")`` mean of
+    ``p_true`` over this frame is the paper's statistic, :func:`analysis.metrics.p_true_by_step`."""
+    lf = frame.lazy()
+    names = lf.collect_schema().names()
+    key = [c for c in TRACE_COLUMNS if c in names]
+    steps = pl.LazyFrame({"_s": list(range(int(horizon) + 1))}, schema={"_s": pl.Int64})
+    tail = (lf.filter(pl.col(STEP) == pl.col(N_STEPS)).join(steps, how="cross")
+            .filter(pl.col("_s") > pl.col(STEP)).with_columns(pl.col("_s").alias(STEP)).drop("_s"))
+    filled = pl.concat([lf.with_columns(pl.lit(False).alias(ENDED)), tail.with_columns(pl.lit(True).alias(ENDED))])
+    return filled.sort(*key, STEP, nulls_last=True).pipe(collect)
+
+
+def write_results(frame: pl.DataFrame, path: str | Path, config: dict | None = None) -> Path:
+    """Write the results table to parquet (zstd), ``method`` and ``agent`` as categoricals, with its
+    provenance (:func:`provenance_metadata`, ``config`` the resolved command config) as key-value
+    metadata."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frame.write_parquet(path, compression="zstd")
+    with_categoricals(frame).write_parquet(path, compression="zstd", metadata=provenance_metadata(frame, config))
     return path
+
+
+def read_provenance(path: str | Path) -> dict:
+    """The provenance of one results file: ``version``, ``command``, ``created_at`` (strings, "" when
+    absent), ``config`` (dict) and ``runs`` (list of dicts); empty values for a file written without."""
+    meta = pl.read_parquet_metadata(path)
+    return {
+        "version": meta.get(META_VERSION, ""),
+        "command": meta.get(META_COMMAND, ""),
+        "created_at": meta.get(META_CREATED, ""),
+        "config": json.loads(meta.get(META_CONFIG) or "{}"),
+        "runs": json.loads(meta.get(META_RUNS) or "[]"),
+    }
 
 
 def collect(query: pl.LazyFrame) -> pl.DataFrame:
@@ -116,15 +207,66 @@ def collect(query: pl.LazyFrame) -> pl.DataFrame:
 
 
 def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
-    """Lazily scan results: a parquet file, a folder of them, a glob, or a list of any of these."""
+    """Lazily scan results: a parquet file, a folder of them (searched recursively), a glob, or a list
+    of any of these. Folders and globs are scanned with hive partitioning on, as polars and duckdb do:
+    a file under ``method=exact/agent=planner/`` gets those columns. Within one source the schema is
+    the first file's (missing columns null, extra ones dropped); several sources are concatenated
+    diagonally (each keeps its columns)."""
     sources = [source] if isinstance(source, (str, Path)) else list(source)
-    files: list[str] = []
+    scans: list[pl.LazyFrame] = []
     for s in sources:
         p = Path(s)
         if p.is_dir():
-            files.extend(str(f) for f in sorted(p.rglob("*.parquet")))
+            if next(p.rglob("*.parquet"), None) is None:
+                continue
+            scans.append(pl.scan_parquet(p, hive_partitioning=True, missing_columns="insert", extra_columns="ignore"))
+        elif p.is_file():
+            scans.append(pl.scan_parquet(p, missing_columns="insert", extra_columns="ignore"))
+        elif any(ch in str(s) for ch in "*?["):
+            if not _glob_matches(str(s)):
+                continue
+            scans.append(pl.scan_parquet(str(s), hive_partitioning=True, missing_columns="insert", extra_columns="ignore"))
         else:
-            files.append(str(p))
-    if not files:
+            raise FileNotFoundError(f"{s}: no such results file or folder")
+    if not scans:
         raise FileNotFoundError(f"no parquet results in {', '.join(map(str, sources))}")
-    return pl.scan_parquet(files, missing_columns="insert", extra_columns="ignore")
+    return scans[0] if len(scans) == 1 else pl.concat(scans, how="diagonal_relaxed")
+
+
+def results_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
+    """The parquet files :func:`scan_results` reads from ``source``, sorted within each source."""
+    import glob
+
+    files: list[Path] = []
+    for s in [source] if isinstance(source, (str, Path)) else list(source):
+        p = Path(s)
+        if p.is_dir():
+            files.extend(sorted(p.rglob("*.parquet")))
+        elif p.is_file():
+            files.append(p)
+        else:
+            files.extend(sorted(Path(f) for f in glob.glob(str(s), recursive=True)))
+    return files
+
+
+def provenance_table(source: str | Path | Sequence[str | Path]) -> pl.DataFrame:
+    """One row per (results file, inference run) of ``source``: the file, percept's version, the
+    command line, and the run's method, η, likelihood, bank sha256 (first 12 hex digits) and
+    recordings; a file without provenance metadata gets one row of nulls beside its name."""
+    rows = []
+    for f in results_files(source):
+        prov = read_provenance(f)
+        base = {"file": str(f), "version": prov["version"] or None, "command": prov["command"] or None}
+        for run in prov["runs"] or [{}]:
+            sha = run.get(BANK_SHA)
+            rows.append({**base, METHOD: run.get(METHOD), ETA: run.get(ETA), LIKELIHOOD: run.get(LIKELIHOOD),
+                         BANK_SHA: sha[:12] if sha else None, "recordings": run.get("recordings")})
+    schema = {"file": pl.String, "version": pl.String, "command": pl.String, METHOD: pl.String, ETA: pl.Float64,
+              LIKELIHOOD: pl.String, BANK_SHA: pl.String, "recordings": pl.Int64}
+    return pl.DataFrame(rows, schema=schema)
+
+
+def _glob_matches(pattern: str) -> bool:
+    import glob
+
+    return next(glob.iglob(pattern, recursive=True), None) is not None

@@ -55,6 +55,12 @@ class LearnedMethod:
         self._rc = torch.from_numpy(scenario.world.cells_rc).float()  # [F, 2]
         self._drqn, self._pred = bank.drqn, bank.predictor
 
+    @property
+    def provenance(self) -> dict:
+        """The bank folder, its weights' sha256, the likelihood and ξ (see :func:`~inference.methods.method_provenance`)."""
+        return {"bank": str(self.bank.path), "bank_sha256": str(self.bank.meta["weights_sha256"]),
+                "likelihood": self.likelihood, "xi": self.xi}
+
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
         zt = torch.from_numpy(np.asarray(z, dtype=np.int64))[None, :, None].expand(self.scenario.n_theta, -1, 1)
         q, q_state = self._drqn(zt, None if state is None else state.q_state)

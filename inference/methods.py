@@ -24,6 +24,13 @@ def method_names() -> list[str]:
     return sorted(_METHODS)
 
 
+def method_provenance(method: Method) -> dict:
+    """Where a built method's models come from: ``bank`` (folder), ``bank_sha256`` (its weights'
+    sha256) and ``likelihood``, None where the method has none (the exact filter), plus whatever
+    else the method reports in its ``provenance`` attribute (ξ, the bank's η)."""
+    return {"bank": None, "bank_sha256": None, "likelihood": None, **getattr(method, "provenance", {})}
+
+
 def make_method(name: str, scenario: Scenario, eta: float | None = None, **options) -> Method:
     """Build method ``name`` for ``scenario`` (``eta``: the behaviour model's Boltzmann parameter)."""
     _load_plugins()

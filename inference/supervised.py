@@ -219,7 +219,10 @@ def train_supervised_bank(folder: Path, scenario: Scenario, seed: int = 0, progr
 
 def make_supervised(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None, **_) -> SupervisedMethod:
     """Factory of method ``supervised`` (η plays no part)."""
-    return SupervisedMethod(scenario, load_supervised(bank, scenario))
+    method = SupervisedMethod(scenario, load_supervised(bank, scenario))
+    folder = shipped_bank(scenario.name) if bank is None else Path(bank)
+    method.provenance = {"bank": str(folder), "bank_sha256": _sha256(folder / WEIGHTS_FILE)}
+    return method
 
 
 register_method("supervised", make_supervised)

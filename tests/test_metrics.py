@@ -87,4 +87,4 @@ def test_scan_results_reads_folders_lazily(tmp_path):
     R.write_results(df.filter(pl.col(R.RECORDING) == "r2"), tmp_path / "sub" / "b.parquet")
     lf = R.scan_results(tmp_path)
     assert isinstance(lf, pl.LazyFrame)
-    assert_frame_equal(M.mean_p_true(lf, [1]), M.mean_p_true(df, [1]))
+    assert_frame_equal(M.mean_p_true(lf, [1]), M.mean_p_true(R.with_categoricals(df), [1]))

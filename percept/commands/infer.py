@@ -33,6 +33,9 @@ class Config:
     """model bank folder for learned methods (default: the bank shipped for the scenario)"""
     likelihood: str | None = None
     """prediction-model likelihood of learned methods: categorical or paper (default: the bank's)"""
+    fill_to_horizon: bool = False
+    """carry each finished episode's last row forward to the scenario's horizon (column ``ended`` marks
+    the copies), so a plain group_by over steps counts every recording at every step"""
     batch_size: int = 512
     """recordings replayed together in one vectorised batch"""
     seed: int = 0
@@ -70,7 +73,7 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
 
     from analysis.results import traces_to_frame
     from inference import run_batch
-    from inference.methods import make_method
+    from inference.methods import make_method, method_provenance
 
     from ..cli import CommandError
 
@@ -88,12 +91,13 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
                 weights = parse_prior(prior, scenario.n_theta)
             except ValueError as e:
                 raise CommandError(str(e)) from None
+            provenance = method_provenance(m)
             for lo in range(0, len(eps), batch_size):
                 chunk = eps[lo: lo + batch_size]
                 blind = run_batch(m, [ep.without_ground_truth() for ep in chunk], prior=weights, use_actions=use_actions)
                 out = [replace(tr, episode=ep) for tr, ep in zip(blind, chunk)]  # ground truth back, for scoring only
                 traces.extend(out)
-                frames.append(traces_to_frame(out, eta=group_eta, use_actions=use_actions))
+                frames.append(traces_to_frame(out, eta=group_eta, use_actions=use_actions, provenance=provenance))
                 bar.update(sum(ep.n_steps + 1 for ep in chunk))
     return pl.concat(frames, how="diagonal_relaxed"), traces
 
@@ -121,11 +125,15 @@ def run(config: Config) -> int:
     import polars as pl
     from tqdm import tqdm
 
-    from analysis.results import P_TRUE, RECORDING, STEP, write_results
+    from analysis.results import P_TRUE, RECORDING, STEP, fill_to_horizon, write_results
     from analysis.timeline import blueprint, log_traces, open_stream
 
+    from .._args import resolved
+
     frame, traces = infer(config)
-    write_results(frame, config.out)
+    if config.fill_to_horizon:
+        frame = fill_to_horizon(frame, max(t.episode.scenario.horizon for t in traces))
+    write_results(frame, config.out, config=resolved(config))
     mean_p = frame.sort(STEP).group_by(RECORDING).agg(pl.col(P_TRUE).last())[P_TRUE].mean()
     summary = f"wrote {frame.height} rows for {len(traces)} recordings to {config.out}"
     if mean_p is not None:

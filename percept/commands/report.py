@@ -24,7 +24,8 @@ class Config:
 
 
 def run(config: Config) -> int:
-    from analysis.report import report_from_results
+    from analysis.report import markdown_table, report_from_results
+    from analysis.results import provenance_table
 
     from ..cli import CommandError
 
@@ -32,5 +33,7 @@ def run(config: Config) -> int:
         path = report_from_results(config.results, config.out)
     except FileNotFoundError as e:
         raise CommandError(str(e)) from None
+    print("provenance of the results read:")
+    print(markdown_table(provenance_table(config.results)))
     print(f"wrote {path} and its figures")
     return 0
