@@ -16,6 +16,7 @@ import numpy as np
 
 STEP_TIMELINE = "step"
 ROOT = "recordings"
+PROPERTIES = "percept"  # the recording property (entity /__properties/percept) with version and command
 
 # segmentation classes of the static maze
 _EMPTY, _WALL, _INJURY, _START, _UNCERTAIN = 0, 1, 2, 3, 4
@@ -179,11 +180,20 @@ def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int =
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(state="expanded"), collapse_panels=False)
 
 
+def describe_sources(sources: Sequence, n_recordings: int, limit: int = 3) -> str:
+    """What was replayed, for a recording name: the first ``limit`` sources and the count of recordings."""
+    shown = [str(s) for s in list(sources)[:limit]] + (["…"] if len(sources) > limit else [])
+    return f"{', '.join(shown)} ({n_recordings} recording{'s' if n_recordings != 1 else ''})"
+
+
 def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
-                default_blueprint=None, strict: bool | None = None):
+                default_blueprint=None, strict: bool | None = None, name: str | None = None,
+                properties: dict | None = None):
     """A rerun recording stream sinking where the user asked: an ``.rrd`` file, a spawned viewer,
     and/or a viewer at ``connect``. ``strict`` sets rerun's strict mode (None leaves it as it is).
-    Returns None when none was asked for."""
+    ``name`` becomes the recording's name in the viewer; the recording's ``percept`` property holds
+    percept's version, the command line and ``properties`` (stringified; None values left out). Returns None when no sink
+    was asked for."""
     if rrd is None and not spawn and connect is None:
         return None
     import rerun as rr
@@ -202,7 +212,21 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
         rec.spawn(connect=False)
         sinks.append(rr.GrpcSink())
     rec.set_sinks(*sinks, default_blueprint=default_blueprint)
+    if name is not None:
+        rec.send_recording_name(name)
+    rec.send_property(PROPERTIES, rr.AnyValues(**recording_properties(properties)))
     return rec
+
+
+def recording_properties(extra: dict | None = None) -> dict[str, str]:
+    """The ``percept`` recording property: version, command line, and ``extra`` as strings."""
+    import shlex
+    import sys
+
+    from recorder._version import __version__
+
+    command = shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv and sys.argv[0] else ""
+    return {"version": __version__, "command": command, **{k: str(v) for k, v in (extra or {}).items() if v is not None}}
 
 
 def log_traces(rec, traces: Sequence, progress=None) -> list[str]:

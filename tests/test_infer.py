@@ -161,3 +161,22 @@ def test_infer_command_writes_parquet_and_rrd(tmp_path, rescue, rescue_recording
     series = [c.to_record_batch() for c in by_path[f"{root}/p_true"] if not c.is_static]
     logged = np.concatenate([np.array(b.column("Scalars:scalars").to_pylist()).ravel() for b in series])
     assert np.allclose(logged, trace.posterior[:, eps[1].ground_truth.theta])
+
+
+def test_rrd_is_named_and_carries_version_and_command(tmp_path, rescue_recordings):
+    """The .rrd of `percept infer` is named by method, scenario and what was replayed, and its
+    `percept` property holds the version and command."""
+    import rerun as rr
+
+    from recorder import __version__
+
+    rrd = tmp_path / "named.rrd"
+    assert main(["infer", str(rescue_recordings[0]), "--out", str(tmp_path / "r.parquet"), "--rrd", str(rrd)]) == 0
+    props = {}
+    for c in rr.chunk.RrdReader(rrd).stream().to_chunks():
+        if c.entity_path.startswith("/__properties"):
+            batch = c.to_record_batch()
+            props.update({n: batch.column(n).to_pylist()[0] for n in batch.schema.names if not n.startswith("rerun.")})
+    assert props["RecordingInfo:name"] == [f"infer exact · rescue · {rescue_recordings[0]} (1 recording)"]
+    assert props["version"] == [__version__] and props["method"] == ["exact"] and props["command"][0]
+    assert "eta" not in props

@@ -126,7 +126,7 @@ def run(config: Config) -> int:
     from tqdm import tqdm
 
     from analysis.results import P_TRUE, RECORDING, STEP, fill_to_horizon, write_results
-    from analysis.timeline import blueprint, log_traces, open_stream
+    from analysis.timeline import blueprint, describe_sources, log_traces, open_stream
 
     from .._args import resolved
 
@@ -140,7 +140,13 @@ def run(config: Config) -> int:
         summary += f"; mean P(true θ) at the last step: {mean_p:.3f}"
     print(summary)
     names = [Path(t.episode.path).stem for t in traces]
-    rec = open_stream("percept_infer", config.rrd, config.spawn, config.connect, default_blueprint=blueprint(names))
+    scenarios = ", ".join(dict.fromkeys(t.episode.scenario.name for t in traces))
+    replayed = describe_sources(config.recordings, len(traces))
+    rec = open_stream("percept_infer", config.rrd, config.spawn, config.connect, default_blueprint=blueprint(names),
+                      name=f"infer {config.method} · {scenarios} · {replayed}",
+                      properties={"method": config.method, "scenario": scenarios, "replayed": replayed,
+                                  "eta": config.eta, "likelihood": config.likelihood, "bank": config.bank,
+                                  "use_actions": config.use_actions})
     if rec is not None:
         with tqdm(total=len(traces), desc="rerun", unit="recording") as bar:
             log_traces(rec, traces, progress=bar.update)

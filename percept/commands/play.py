@@ -135,7 +135,10 @@ def run(config: Config) -> int:
             method = make_method(config.live, scenario, eta=scenario.eta, bank=config.bank)
         except (ValueError, OSError) as e:
             raise CommandError(str(e)) from None
-        rec = open_stream("percept_play", config.rrd, config.spawn, config.connect)
+        rec = open_stream("percept_play", config.rrd, config.spawn, config.connect,
+                          name=f"play live {config.live} · {scenario.name} · participant {config.participant}",
+                          properties={"method": config.live, "scenario": scenario.name,
+                                      "participant": config.participant})
         listener = LiveListener(rec, method, scenario, use_actions=config.use_actions)
 
     spec = SessionSpec(scenario=scenario, out=config.out, seed=config.seed, theta=theta,

@@ -27,7 +27,7 @@ class Config:
 def run(config: Config) -> int:
     from tqdm import tqdm
 
-    from analysis.timeline import _log_episode_static, blueprint, open_stream
+    from analysis.timeline import _log_episode_static, blueprint, describe_sources, open_stream
     from recorder import find_recordings, read
 
     from ..cli import CommandError
@@ -38,8 +38,11 @@ def run(config: Config) -> int:
     episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=len(paths) < 10)]
     names = _unique_names(paths)
     spawn = config.rrd is None and config.connect is None
+    scenarios = ", ".join(dict.fromkeys(e.scenario.name for e in episodes))
+    replayed = describe_sources(config.recordings, len(episodes))
     rec = open_stream("percept_view", config.rrd, spawn, config.connect,
-                      default_blueprint=blueprint(names, with_posterior=False))
+                      default_blueprint=blueprint(names, with_posterior=False),
+                      name=f"view · {scenarios} · {replayed}", properties={"scenario": scenarios, "replayed": replayed})
     for name, episode in zip(names, tqdm(episodes, desc="rerun", unit="recording", disable=len(paths) < 10)):
         _log_episode_static(rec, name, episode)
     rec.flush()
