@@ -32,7 +32,7 @@ from . import topics
 from ._signals import signals_deferred
 from .recording import RecordingWriter
 from .scenario import Scenario
-from .sim import episode_rngs, observe, reset, step
+from .sim import U_MOVE, U_OBSERVE, episode_uniforms, observe, reset, step
 from .simulate import recording_name
 
 AGENT = "human"
@@ -81,8 +81,8 @@ class Listener(Protocol):
 class HumanEpisode:
     """One keyboard episode of configuration ``theta``, recorded to ``path`` step by step.
 
-    Uniforms come from :func:`~recorder.sim.episode_rngs` keyed by (seed, θ, episode), laid out as in
-    :func:`~recorder.simulate.rollout` (column 0 observation, column 2 move), so the same keys give
+    Uniforms come from :func:`~recorder.sim.episode_uniforms` keyed by (seed, θ, episode), as in
+    :func:`~recorder.simulate.rollout`, so the same keys give
     the same episode a simulated agent would have had. ``k`` is the current step (observations
     z_0..z_k are written); ``end_reason`` is None while the episode runs.
     """
@@ -92,11 +92,11 @@ class HumanEpisode:
         self.scenario, self.theta, self.seed, self.episode = scenario, int(theta), int(seed), int(episode)
         self.path = Path(path)
         world = scenario.world
-        self._u = episode_rngs(seed, np.array([theta]), np.array([episode]))[0].random((scenario.horizon + 1, 3))
+        self._u = episode_uniforms(seed, np.array([theta]), np.array([episode]), scenario.horizon)[0]  # [T+1, 3]
         self._sites_rc = [tuple(map(int, rc)) for rc in world.sites_rc]
         self.n_injuries = int(bin(int(world.full_mask[self.theta])).count("1"))
         self.state = reset(world, np.array([self.theta]))
-        self.z = int(observe(world, self.state, self._u[0, :1])[0])
+        self.z = int(observe(world, self.state, self._u[0, U_OBSERVE:U_OBSERVE + 1])[0])
         self.k = 0
         self.total_reward = 0.0
         self.end_reason: str | None = None
@@ -129,9 +129,9 @@ class HumanEpisode:
             raise RuntimeError(f"episode {self.episode} has ended ({self.end_reason})")
         t = time.time_ns()
         a = np.array([int(action)])
-        self.state, reward, terminated = step(self.scenario, self.state, a, self._u[self.k, 2:3])
+        self.state, reward, terminated = step(self.scenario, self.state, a, self._u[self.k, U_MOVE:U_MOVE + 1])
         self.k += 1
-        self.z = int(observe(self.scenario.world, self.state, self._u[self.k, :1])[0])
+        self.z = int(observe(self.scenario.world, self.state, self._u[self.k, U_OBSERVE:U_OBSERVE + 1])[0])
         self.total_reward += float(reward[0])
         self._writer.write_step(self.k, self.observed_rc, int(action), self.true_rc, self.rescued_rc,
                                 float(reward[0]), t)

@@ -30,6 +30,17 @@ def episode_rngs(seed: int, thetas: np.ndarray, episodes: np.ndarray) -> list[np
             for t, e in zip(thetas, episodes, strict=True)]
 
 
+# columns of the per-step uniforms of an episode: [T+1, 3]
+U_OBSERVE, U_POLICY, U_MOVE = 0, 1, 2
+
+
+def episode_uniforms(seed: int, thetas: np.ndarray, episodes: np.ndarray, horizon: int) -> np.ndarray:
+    """Every uniform an episode uses, [E, T+1, 3]: row k holds the draw of observation z_k
+    (:data:`U_OBSERVE`), the policy's draw for a_k (:data:`U_POLICY`) and the move of a_k
+    (:data:`U_MOVE`). The simulator, the keyboard session and the gymnasium environment all read these."""
+    return np.stack([g.random((horizon + 1, 3)) for g in episode_rngs(seed, thetas, episodes)])
+
+
 def reset(world: World, thetas: np.ndarray) -> State:
     """Every episode starts on the start cell with nothing rescued."""
     thetas = np.asarray(thetas, dtype=np.int64)

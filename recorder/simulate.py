@@ -14,7 +14,7 @@ from ._signals import signals_deferred
 from .agents import Agent
 from .recording import RecordingWriter
 from .scenario import Scenario
-from .sim import episode_rngs, observe, reset, step
+from .sim import U_MOVE, U_OBSERVE, U_POLICY, episode_uniforms, observe, reset, step
 
 
 @dataclass(frozen=True)
@@ -43,18 +43,18 @@ def rollout(scenario: Scenario, agent: Agent, thetas: np.ndarray, episodes: np.n
     world = scenario.world
     thetas = np.asarray(thetas, dtype=np.int64)
     horizon = scenario.horizon
-    u = np.stack([g.random((horizon + 1, 3)) for g in episode_rngs(seed, thetas, np.asarray(episodes))])  # [E, T+1, 3]
+    u = episode_uniforms(seed, thetas, np.asarray(episodes), horizon)  # [E, T+1, 3]
     policy = agent.begin(thetas)
     state = reset(world, thetas)
     n = len(thetas)
-    z = observe(world, state, u[:, 0, 0])
+    z = observe(world, state, u[:, 0, U_OBSERVE])
     active = np.ones(n, dtype=bool)
     no = np.zeros(n, dtype=bool)
     yield StepBatch(0, active, z, np.full(n, -1), state.pos, state.rescued, np.zeros(n), no, no)
     for k in range(horizon):
-        action = policy(z, state.rescued, u[:, k, 1])
-        state, reward, terminated = step(scenario, state, action, u[:, k, 2])
-        z = observe(world, state, u[:, k + 1, 0])
+        action = policy(z, state.rescued, u[:, k, U_POLICY])
+        state, reward, terminated = step(scenario, state, action, u[:, k, U_MOVE])
+        z = observe(world, state, u[:, k + 1, U_OBSERVE])
         truncated = ~terminated if k + 1 == horizon else no
         yield StepBatch(k + 1, active, z, action, state.pos, state.rescued, reward, terminated & active, truncated & active)
         active = active & ~terminated
