@@ -11,7 +11,7 @@ from recorder._version import __version__
 
 from ._args import add_config_args, config_from_args
 
-COMMANDS = ("demo", "record", "inspect", "infer", "play", "view", "report", "experiment", "train")
+COMMANDS = ("demo", "record", "inspect", "infer", "play", "view", "report", "experiment", "train", "export")
 
 
 class CommandError(Exception):
