@@ -37,6 +37,7 @@ class RecordingWriter:
 
     ``metadata`` goes into the ``percept.session`` record (values are stringified; dicts and lists as
     JSON). ``theta`` (ground truth) is written once under ``/ground_truth/theta`` when given.
+    ``foxglove`` adds Foxglove's scene channels (:mod:`recorder.foxglove_scene`).
     Use as a context manager, or call :meth:`close` with the end reason.
     """
 
@@ -48,6 +49,7 @@ class RecordingWriter:
         theta: int | None = None,
         flush_every_steps: int = 1,
         start_time_ns: int | None = None,
+        foxglove: bool = True,
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -72,6 +74,11 @@ class RecordingWriter:
                                     "application/toml", scenario.source.encode())
         if theta is not None:
             self._write(topics.GT_THETA, self._start_ns, {"theta": int(theta), "cells": scenario.theta_cells(theta)})
+        self._foxglove = None
+        if foxglove:  # Foxglove's scene channels beside ours (recorder.foxglove_scene)
+            from .foxglove_scene import FoxgloveScene
+
+            self._foxglove = FoxgloveScene(self._writer, scenario, theta, self._start_ns)
         self._writer.flush()
         self.steps_written = -1
         self.closed = False
@@ -100,6 +107,8 @@ class RecordingWriter:
                                              "rescued": [[int(r), int(c)] for r, c in (rescued or [])],
                                              "reward": float(reward)})
         self._write(topics.OBSERVATION, t, {"step": step, "row": int(observation[0]), "col": int(observation[1])})
+        if self._foxglove is not None:
+            self._foxglove.write_step(step, observation, state, t)
         self.steps_written = step
         if (step + 1) % self._flush_every == 0:
             self._writer.flush()
@@ -216,6 +225,9 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
                     topic = channels.get(record.channel_id)
                     if topic is None:
                         raise RecordingError(f"{path}: message on unknown channel {record.channel_id}")
+                    if topic not in topics.SCHEMAS:  # another schema's channel (Foxglove's): counted, not decoded
+                        messages.setdefault(topic, []).append(None)
+                        continue
                     try:
                         messages.setdefault(topic, []).append(orjson.loads(record.data))
                     except orjson.JSONDecodeError as e:

@@ -114,11 +114,13 @@ def record(
     flush_every_steps: int = 4,
     progress=None,
     step_period_ns: int = 100_000_000,
+    foxglove: bool = True,
 ) -> list[Path]:
     """Record ``episodes_per_theta`` episodes of every θ in ``thetas`` into ``out``, one MCAP file
     each, writing all episodes of a batch in lockstep. ``config`` (the resolved command config) goes
     into each file's metadata. A KeyboardInterrupt finishes every open file as ``interrupted``.
-    ``progress(episodes_finished, steps)`` is called after every step. Returns the paths written."""
+    ``progress(episodes_finished, steps)`` is called after every step. ``foxglove`` adds Foxglove's
+    scene channels to every file. Returns the paths written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     pairs = [(t, e) for t in thetas for e in range(episodes_per_theta)]
@@ -143,7 +145,7 @@ def record(
                 }
                 path = out / recording_name(scenario, agent.name, t, e, seed)
                 writers.append(RecordingWriter(path, scenario, meta, theta=t, flush_every_steps=flush_every_steps,
-                                               start_time_ns=t0))
+                                               start_time_ns=t0, foxglove=foxglove))
                 paths.append(path)
             for b in rollout(scenario, agent, thetas_b, episodes_b, seed):
                 log_time = t0 + b.k * step_period_ns

@@ -10,6 +10,13 @@ GT_PREFIX = "/ground_truth/"
 GT_STATE = "/ground_truth/state"
 GT_THETA = "/ground_truth/theta"
 
+# Foxglove well-known-schema channels (foxglove.SceneUpdate, protobuf) beside the percept.* ones, for
+# Foxglove's 3D panel; written by recorder.foxglove_scene, never read back
+FOXGLOVE_MAZE = "/foxglove/maze"
+FOXGLOVE_OBSERVATION = "/foxglove/observation"
+GT_FOXGLOVE_SCENE = "/ground_truth/foxglove/scene"
+FOXGLOVE_TOPICS = (FOXGLOVE_MAZE, FOXGLOVE_OBSERVATION, GT_FOXGLOVE_SCENE)
+
 SESSION_METADATA = "percept.session"
 SCENARIO_ATTACHMENT = "scenario.toml"
 PROFILE = "percept"

@@ -46,8 +46,9 @@ def test_files_open_in_standard_mcap_readers(rescue_recordings):
         summary = reader.get_summary()
         topics_seen = {c.topic for c in summary.channels.values()}
         assert {topics.OBSERVATION, topics.ACTION, topics.GT_STATE, topics.GT_THETA, topics.EPISODE_END} <= topics_seen
-        assert all(c.message_encoding == "json" for c in summary.channels.values())
-        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+        ours = [c for c in summary.channels.values() if c.topic in topics.SCHEMAS]
+        assert all(c.message_encoding == "json" for c in ours)
+        assert all(summary.schemas[c.schema_id].encoding == "jsonschema" for c in ours)
         attachments = list(reader.iter_attachments())
         assert [a.name for a in attachments] == [topics.SCENARIO_ATTACHMENT]
         meta = {m.name: m.metadata for m in reader.iter_metadata()}

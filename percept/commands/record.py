@@ -26,6 +26,8 @@ class Config:
     """Boltzmann η of the simulated human (default: the scenario's human.eta)"""
     flush_every_steps: int = 4
     """flush a chunk to disk every N steps: a killed recorder loses at most the last N steps"""
+    foxglove: bool = True
+    """also write Foxglove scene channels (maze, observed and true positions, trail) for Foxglove's 3D panel"""
 
     def __post_init__(self):
         if self.episodes < 1:
@@ -58,7 +60,8 @@ def run(config: Config) -> int:
     total = len(thetas) * config.episodes
     with tqdm(total=total, unit="episode", desc=f"record {scenario.name}/{agent.name}") as bar:
         paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, resolved(config),
-                       flush_every_steps=config.flush_every_steps, progress=lambda done, steps: bar.update(done))
+                       flush_every_steps=config.flush_every_steps, progress=lambda done, steps: bar.update(done),
+                       foxglove=config.foxglove)
     print(f"wrote {len(paths)} recordings of {scenario.name!r} ({agent.name}, θ {config.theta}, seed {config.seed}) "
           f"to {config.out}/")
     return 0
