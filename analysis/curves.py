@@ -47,7 +47,8 @@ def write_curves_rrd(bank: Path, rrd: Path) -> Path:
 
     from .timeline import open_stream
 
-    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint())
+    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint(), name=f"train · {Path(bank)}",
+                      properties={"bank": bank})
     log_curves(rec, pl.read_parquet(Path(bank) / CURVES_FILE))
     rec.flush()
     rec.disconnect()
