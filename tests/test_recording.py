@@ -115,7 +115,7 @@ def test_ctrl_c_finishes_every_file_cleanly(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 30
     while time.time() < deadline and (not out.exists() or len(list(out.glob("*.mcap"))) < 4
-                                      or min(p.stat().st_size for p in out.glob("*.mcap")) < 20_000):
+                                      or min(p.stat().st_size for p in out.glob("*.mcap")) < 45_000):  # > 100 steps, Foxglove channels included
         time.sleep(0.1)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
