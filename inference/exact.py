@@ -9,6 +9,10 @@ with α_0(s) = δ(s = start) O(z_0 | start). Messages are normalised per (θ, re
 and the normalisers accumulate into the log evidence. A path that already reached a terminal state
 gets no weight once a later observation arrives; :meth:`ExactMethod.end` conditions the last step on
 how the episode ended. All arrays are θ-major: ``alpha`` is [Θ, R, M, F].
+
+``behaviour="uniform"`` replaces the behaviour model (II) by uniform actions: the exact likelihood of
+the observations under θ's dynamics and sensing alone, the ideal behaviour-blind filter (method
+``exact-blind``), which the ``trajectory`` baseline approximates.
 """
 
 from __future__ import annotations
@@ -28,20 +32,29 @@ class ExactState:
     z: np.ndarray  # [R] current observation
 
 
+BEHAVIOURS = ("boltzmann", "uniform")
+
+
 class ExactMethod:
-    """The exact Bayes filter under the planner model with Boltzmann parameter ``eta``."""
+    """The exact Bayes filter under the planner model with Boltzmann parameter ``eta``
+    (``behaviour="boltzmann"``), or with the person's actions uniform (``"uniform"``: η plays no part)."""
 
-    name = "exact"
-
-    def __init__(self, scenario: Scenario, eta: float | None = None):
+    def __init__(self, scenario: Scenario, eta: float | None = None, behaviour: str = "boltzmann"):
+        if behaviour not in BEHAVIOURS:
+            raise ValueError(f"--behaviour {behaviour!r}: choose one of {', '.join(BEHAVIOURS)}")
         self.scenario = scenario
+        self.behaviour = behaviour
+        self.name = "exact" if behaviour == "boltzmann" else "exact-blind"
         self.eta = scenario.eta if eta is None else float(eta)
         world = scenario.world
         n_theta, n_free = world.wall.shape
         n_masks = world.n_masks
         self._n = (n_theta, n_masks, n_free)
         # (II) behaviour model, per observed cell: π[z, θ, m, a]
-        self._pi = np.ascontiguousarray(boltzmann(planner_q(scenario), self.eta).transpose(2, 0, 1, 3))
+        if behaviour == "uniform":
+            self._pi = np.full((n_free, n_theta, n_masks, 4), 0.25)
+        else:
+            self._pi = np.ascontiguousarray(boltzmann(planner_q(scenario), self.eta).transpose(2, 0, 1, 3))
         # position transition per θ and action, the move noise folded in:
         # T[θ, p, a, p'] = Σ_d P(d | a) [next_pos(θ, p, d) = p']
         g = np.zeros((n_theta, n_free, 4, n_free))

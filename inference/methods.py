@@ -1,5 +1,6 @@
-"""The registry of posterior methods: ``exact`` here; ``learned`` and the baselines ``trajectory`` and
-``supervised`` register themselves from their own modules (imported on first use: they need torch)."""
+"""The registry of posterior methods: ``exact`` and its behaviour-blind limit ``exact-blind`` here;
+``learned``, the baselines ``trajectory`` and ``supervised`` and the ablation ``trajectory-pi``
+register themselves from their own modules (imported on first use: they need torch)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,10 @@ from .engine import Method
 from .exact import ExactMethod
 
 MethodFactory = Callable[..., Method]
-_METHODS: dict[str, MethodFactory] = {"exact": lambda scenario, eta=None, **_: ExactMethod(scenario, eta)}
+_METHODS: dict[str, MethodFactory] = {
+    "exact": lambda scenario, eta=None, behaviour="boltzmann", **_: ExactMethod(scenario, eta, behaviour),
+    "exact-blind": lambda scenario, eta=None, **_: ExactMethod(scenario, eta, "uniform"),
+}
 
 
 def register_method(name: str, factory: MethodFactory) -> None:
