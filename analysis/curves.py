@@ -1,5 +1,6 @@
 """Training curves of a model bank (``curves.parquet``) to rerun: one series per (metric, θ), on one
-``train_step`` timeline (a DRQN iteration or a predictor step, by phase)."""
+``train_step`` timeline (a DRQN iteration or a predictor step, by phase: ``predictor`` on π_θ's
+trajectories, ``blind`` on the θ-blind explorer's)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,8 @@ import polars as pl
 
 TIMELINE = "train_step"
 METRICS = {"drqn": ("episode_return", "td_loss", "epsilon"),
-           "predictor": ("predictor_ce", "predictor_mse", "predictor_end_bce")}
+           "predictor": ("predictor_ce", "predictor_mse", "predictor_end_bce"),
+           "blind": ("predictor_ce", "predictor_mse", "predictor_end_bce")}
 
 
 def log_curves(rec, curves: pl.DataFrame) -> list[str]:

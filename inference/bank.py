@@ -1,7 +1,8 @@
 """Model banks: the trained DRQN and predictor ensembles of one scenario, as a folder.
 
-A bank folder holds ``weights.safetensors`` (every tensor of both ensembles, prefixed ``drqn.`` and
-``predictor.``) and ``bank.json`` (scenario name and sha256, θ order, η, ξ, default likelihood,
+A bank folder holds ``weights.safetensors`` (every tensor of the three ensembles, prefixed ``drqn.``,
+``predictor.`` and ``blind.``: the behaviour model, the prediction model trained on π_θ, and the
+behaviour-blind prediction model of the ``trajectory`` baseline) and ``bank.json`` (scenario name and sha256, θ order, η, ξ, default likelihood,
 architecture, the resolved training config, seed, package version, final metrics, and the sha256 of
 the weights file). Loading checks all of it and fails with a :class:`BankError` that names the file
 and the field; nothing is unpickled.
@@ -25,7 +26,7 @@ from .models import DRQN, Predictor
 
 WEIGHTS_FILE = "weights.safetensors"
 META_FILE = "bank.json"
-BANK_FORMAT = 1
+BANK_FORMAT = 2  # 2: the behaviour-blind predictor (``blind.``) joined the bank
 LIKELIHOODS = ("categorical", "paper")
 _REQUIRED = ("format", "scenario_name", "scenario_sha256", "thetas", "eta", "xi", "likelihood", "architecture",
              "train_config", "seed", "version", "metrics", "weights_sha256")
@@ -38,12 +39,14 @@ class BankError(ValueError):
 
 @dataclass(frozen=True)
 class Bank:
-    """A loaded model bank: both ensembles (in eval mode) and the metadata of ``bank.json``."""
+    """A loaded model bank: the three ensembles (in eval mode) and the metadata of ``bank.json``.
+    ``predictor`` learned from trajectories of π_θ; ``blind`` from the θ-blind ``explorer``'s."""
 
     path: Path
     meta: dict[str, Any]
     drqn: DRQN
     predictor: Predictor
+    blind: Predictor
 
     @property
     def eta(self) -> float:
@@ -63,27 +66,29 @@ def theta_order(scenario: Scenario) -> list[dict[str, str]]:
     return [scenario.theta_cells(t) for t in range(scenario.n_theta)]
 
 
-def build_models(architecture: dict[str, int], seed: int = 0) -> tuple[DRQN, Predictor]:
+def build_models(architecture: dict[str, int], seed: int = 0) -> tuple[DRQN, Predictor, Predictor]:
     """Fresh ensembles of the given architecture (``n_theta``, ``n_cells``, ``hidden`` of the DRQN,
-    ``predictor_hidden``, ``head_hidden``)."""
+    ``predictor_hidden``, ``head_hidden``): the DRQN, the predictor and the blind predictor."""
     a = architecture
     return (DRQN(a["n_theta"], a["n_cells"], a["hidden"], a["head_hidden"], seed=seed),
-            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed))
+            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed),
+            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2))
 
 
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor, *, eta: float, xi: float,
-              likelihood: str, architecture: dict[str, int], train_config: dict, seed: int, metrics: dict) -> Path:
+def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor, blind: Predictor, *, eta: float,
+              xi: float, likelihood: str, architecture: dict[str, int], train_config: dict, seed: int,
+              metrics: dict) -> Path:
     """Write a bank folder (weights, then metadata last, so a half-written bank fails to load)."""
     from safetensors.torch import save_file
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    tensors = {f"drqn.{k}": v.detach().contiguous() for k, v in drqn.state_dict().items()}
-    tensors |= {f"predictor.{k}": v.detach().contiguous() for k, v in predictor.state_dict().items()}
+    tensors = {f"{prefix}{k}": v.detach().contiguous()
+               for prefix, module in _members(drqn, predictor, blind) for k, v in module.state_dict().items()}
     weights = folder / WEIGHTS_FILE
     save_file(tensors, str(weights), metadata={"scenario_sha256": scenario.sha256})
     meta = {
@@ -105,6 +110,11 @@ def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor
     tmp.write_text(json.dumps(meta, indent=1))
     tmp.replace(folder / META_FILE)
     return folder
+
+
+def _members(drqn: DRQN, predictor: Predictor, blind: Predictor) -> tuple[tuple[str, Any], ...]:
+    """(tensor-name prefix, module) of each ensemble in the weights file."""
+    return (("drqn.", drqn), ("predictor.", predictor), ("blind.", blind))
 
 
 def shipped_bank(scenario_name: str) -> Path:
@@ -136,7 +146,8 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         if key not in meta:
             raise BankError(f"{meta_path}: field {key!r} is missing")
     if meta["format"] != BANK_FORMAT:
-        raise BankError(f"{meta_path}: field 'format' is {meta['format']!r}, this percept reads {BANK_FORMAT}")
+        raise BankError(f"{meta_path}: field 'format' is {meta['format']!r}, this percept reads {BANK_FORMAT} "
+                        f"(retrain with `percept train`)")
     if meta["scenario_sha256"] != scenario.sha256:
         raise BankError(f"{meta_path}: field 'scenario_sha256' is {str(meta['scenario_sha256'])[:12]}… (scenario "
                         f"{meta['scenario_name']!r}), but the recordings' scenario {scenario.name!r} is "
@@ -161,8 +172,8 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         tensors = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as e:
         raise BankError(f"{weights}: cannot read safetensors ({e})") from None
-    drqn, predictor = build_models(arch)
-    for prefix, module in (("drqn.", drqn), ("predictor.", predictor)):
+    drqn, predictor, blind = build_models(arch)
+    for prefix, module in _members(drqn, predictor, blind):
         state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
         expected = module.state_dict()
         for name, ref in expected.items():
@@ -174,7 +185,7 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         module.load_state_dict(state, strict=True)
         module.eval()
         module.requires_grad_(False)
-    return Bank(folder, meta, drqn, predictor)
+    return Bank(folder, meta, drqn, predictor, blind)
 
 
 def read_torch_checkpoint(path: Path) -> dict:

@@ -9,6 +9,10 @@ model (I) ϑ_θ from the predictor: ``categorical`` (a softmax over free cells, 
 Z_r) or ``paper`` (eq. 12: softmax over actions of -ξ ‖Z_r - F_θ(Z_0:r-1, a)‖₂ on the expected
 (row, col) of eq. 11). With recorded actions the sum is replaced by the recorded a. The end head
 models how the episode stops (the exact filter's terminal states). Nothing here reads ground truth.
+
+``behaviour="uniform"`` weights the unobserved action uniformly instead of by π_θ; with the bank's
+behaviour-blind predictor (``predictor="blind"``) that is the ``trajectory`` baseline, with the
+predictor trained on π_θ it is the ablation ``trajectory-pi`` (see :mod:`inference.trajectory`).
 """
 
 from __future__ import annotations
@@ -30,22 +34,31 @@ from .models import N_ACTIONS, NO_ACTION, LSTMState, flush_denormal, take_member
 
 @dataclass(frozen=True)
 class LearnedState:
-    """Per (θ, recording): both LSTM states, the predictor's summary of Z_0:k and Q_θ(h_k, ·)."""
+    """Per (θ, recording): both LSTM states, the predictor's summary of Z_0:k and Q_θ(h_k, ·)
+    (the DRQN's parts are None with a uniform behaviour model)."""
 
-    q_state: LSTMState  # [Θ, R, H] each
+    q_state: LSTMState | None  # [Θ, R, H] each
     p_state: LSTMState
     summary: torch.Tensor  # [Θ, R, 1, H]
-    q: torch.Tensor  # [Θ, R, A]
+    q: torch.Tensor | None  # [Θ, R, A]
+
+
+PREDICTORS = ("policy", "blind")  # trained on trajectories of π_θ, or of the θ-blind explorer
+BEHAVIOURS = ("boltzmann", "uniform")
+_NAMES = {("policy", "boltzmann"): "learned", ("blind", "uniform"): "trajectory", ("policy", "uniform"): "trajectory-pi"}
 
 
 class LearnedMethod:
-    """Eq. (13) with the DRQN behaviour model and the LSTM prediction model of a :class:`Bank`."""
-
-    name = "learned"
-    uniform_behaviour = False  # the trajectory baseline weights the unobserved action uniformly instead
+    """Eq. (13) with the DRQN behaviour model (or uniform actions) and an LSTM prediction model of a
+    :class:`Bank`: ``predictor`` ``"policy"`` (trained on π_θ) or ``"blind"`` (trained on the explorer)."""
 
     def __init__(self, scenario: Scenario, bank: Bank, eta: float | None = None, likelihood: str | None = None,
-                 xi: float | None = None):
+                 xi: float | None = None, predictor: str = "policy", behaviour: str = "boltzmann"):
+        if predictor not in PREDICTORS:
+            raise ValueError(f"predictor {predictor!r}: choose one of {', '.join(PREDICTORS)}")
+        if behaviour not in BEHAVIOURS:
+            raise ValueError(f"--behaviour {behaviour!r}: choose one of {', '.join(BEHAVIOURS)}")
+        self.name = _NAMES[predictor, behaviour]
         self.scenario, self.bank = scenario, bank
         self.eta = bank.eta if eta is None else float(eta)
         self.likelihood = bank.likelihood if likelihood is None else likelihood
@@ -53,7 +66,8 @@ class LearnedMethod:
             raise ValueError(f"--likelihood {self.likelihood!r}: choose one of {', '.join(LIKELIHOODS)}")
         self.xi = bank.xi if xi is None else float(xi)
         self._rc = torch.from_numpy(scenario.world.cells_rc).float()  # [F, 2]
-        self._drqn, self._pred = bank.drqn, bank.predictor
+        self._drqn = None if behaviour == "uniform" else bank.drqn  # None: π_θ uniform
+        self._pred = bank.predictor if predictor == "policy" else bank.blind
 
     @property
     def provenance(self) -> dict:
@@ -63,8 +77,10 @@ class LearnedMethod:
 
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
         zt = torch.from_numpy(np.asarray(z, dtype=np.int64))[None, :, None].expand(self.scenario.n_theta, -1, 1)
-        q, q_state = self._drqn(zt, None if state is None else state.q_state)
         summary, p_state = self._pred(zt, None if state is None else state.p_state)
+        if self._drqn is None:
+            return LearnedState(None, p_state, summary, None)
+        q, q_state = self._drqn(zt, None if state is None else state.q_state)
         return LearnedState(q_state, p_state, summary, q[:, :, 0])
 
     def _log_pred(self, summary: torch.Tensor, z: np.ndarray, slots: slice) -> torch.Tensor:
@@ -91,7 +107,7 @@ class LearnedMethod:
     def step(self, state: LearnedState, z_next: np.ndarray, action: np.ndarray | None) -> tuple[LearnedState, np.ndarray]:
         with torch.inference_mode(), flush_denormal():
             log_pred = self._log_pred(state.summary, z_next, slice(0, N_ACTIONS))  # (I) [Θ, R, A]
-            log_pi = self._log_behaviour(state.q)  # (II) eq. (8)-(9)
+            log_pi = self._log_behaviour(state.q, log_pred)  # (II) eq. (8)-(9)
             joint = log_pred + log_pi
             if action is None:
                 ll = torch.logsumexp(joint, dim=-1)  # eq. (13): the unobserved action marginalised
@@ -102,17 +118,16 @@ class LearnedMethod:
             new_state = self._advance(state, z_next)
         return new_state, ll.T.double().numpy()
 
-    def _log_behaviour(self, q: torch.Tensor) -> torch.Tensor:
-        """log π_θ(a | h_k) [Θ, R, A]: the Boltzmann policy over the DRQN's Q, or uniform."""
-        if self.uniform_behaviour:
-            return torch.full_like(q, -float(np.log(q.shape[-1])))
+    def _log_behaviour(self, q: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+        """log π_θ(a | h_k) [Θ, R, A]: the Boltzmann policy over the DRQN's Q, or uniform (shaped ``like``)."""
+        if q is None:
+            return torch.full_like(like, -float(np.log(N_ACTIONS)))
         return torch.log_softmax(self.eta * q.double(), dim=-1).float()
 
     def action_probs(self, state: LearnedState) -> np.ndarray:
-        q = state.q.double().numpy().transpose(1, 0, 2)  # [R, Θ, A]
-        if self.uniform_behaviour:
-            return np.full(q.shape, 1.0 / q.shape[-1])
-        return boltzmann(q, self.eta)
+        if state.q is None:
+            return np.full((state.summary.shape[1], self.scenario.n_theta, N_ACTIONS), 1.0 / N_ACTIONS)
+        return boltzmann(state.q.double().numpy().transpose(1, 0, 2), self.eta)  # [R, Θ, A]
 
     def end(self, state: LearnedState, terminated: np.ndarray) -> np.ndarray:
         with torch.inference_mode(), flush_denormal():
@@ -122,15 +137,18 @@ class LearnedMethod:
         return ll.T.numpy()
 
     def select(self, state: LearnedState, rows) -> LearnedState:
-        sel = lambda t: t[:, rows]  # noqa: E731
-        return LearnedState((sel(state.q_state[0]), sel(state.q_state[1])),
-                            (sel(state.p_state[0]), sel(state.p_state[1])), sel(state.summary), sel(state.q))
+        sel = lambda t: None if t is None else t[:, rows]  # noqa: E731
+        q_state = None if state.q_state is None else (sel(state.q_state[0]), sel(state.q_state[1]))
+        return LearnedState(q_state, (sel(state.p_state[0]), sel(state.p_state[1])), sel(state.summary), sel(state.q))
 
 
 def make_learned(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
-                 likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
-    """Factory of method ``learned``: ``bank`` folder (None: the bank shipped for the scenario)."""
-    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi)
+                 likelihood: str | None = None, xi: float | None = None, behaviour: str = "boltzmann",
+                 **_) -> LearnedMethod:
+    """Factory of method ``learned``: ``bank`` folder (None: the bank shipped for the scenario);
+    ``behaviour="uniform"`` gives the ablation ``trajectory-pi``."""
+    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
+                         behaviour=behaviour)
 
 
 class DrqnAgent:

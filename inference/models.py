@@ -118,7 +118,8 @@ class Predictor(nn.Module):
         self.action_embedding = _uniform(g, (n_members, N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
         self.categorical = EnsembleLinear(n_members, head_hidden, n_cells, g)
         self.mean = EnsembleLinear(n_members, head_hidden, 2, g)
-        self.end = EnsembleLinear(n_members, hidden, 1, g)
+        self.end_fc = EnsembleLinear(n_members, hidden, head_hidden, g)
+        self.end = EnsembleLinear(n_members, head_hidden, 1, g)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
@@ -145,8 +146,10 @@ class Predictor(nn.Module):
         return self.categorical(x), self.mean(x)
 
     def end_logit(self, h: torch.Tensor) -> torch.Tensor:
-        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
-        return self.end(h)[..., 0]
+        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k). A hidden layer of its own: the
+        end is a conjunction (on the exit cell, every injury of θ rescued) that one affine map of
+        the summary fits poorly."""
+        return self.end(torch.relu(self.end_fc(h)))[..., 0]
 
 
 @contextlib.contextmanager

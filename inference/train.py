@@ -6,7 +6,9 @@
 2. Prediction model (I): trajectories of π_θ(a | h) = softmax(η Q_θ(h, ·)) (eq. 8) train the
    predictor ensemble: cross-entropy over free cells (``categorical``), the MSE of eq. (11) on the
    expected next (row, col) (``paper``), and a binary cross-entropy for the episode's end.
-3. Evaluation: the greedy DRQN's mean return per θ against the planner's.
+3. Behaviour-blind prediction model: the same losses on trajectories of the θ-blind ``explorer``
+   agent (its actions never depend on θ), for the ``trajectory`` baseline.
+4. Evaluation: the greedy DRQN's mean return per θ against the planner's.
 
 Layout everywhere: ``[Θ, B, ...]``, member-major. Randomness: one generator per (seed, phase,
 iteration), so ``--resume`` continues a run exactly.
@@ -33,6 +35,8 @@ from .models import DRQN, N_ACTIONS, NO_ACTION, Predictor, flush_denormal
 
 CURVES_FILE = "curves.parquet"
 CHECKPOINT_FILE = "checkpoint.pt"
+BLIND_EPISODE_OFFSET = 20_000_000  # episode indices of the blind predictor's training data
+BLIND_AGENTS = ("explorer", "random", "planner")
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,16 @@ class TrainConfig:
     """episodes per θ per predictor step"""
     predictor_lr: float = 3e-3
     """Adam learning rate of the predictor"""
+    blind_episodes: int = 800
+    """trajectories of the θ-blind explorer per θ for the blind predictor (the trajectory baseline)"""
+    blind_steps: int = 1200
+    """gradient steps of the blind predictor (batch and learning rate as the predictor's; twice the
+    predictor's: the explorer's episodes are longer, and its end head learns slowly)"""
+    blind_agent: str = "explorer"
+    """agent whose trajectories train the blind predictor: explorer or random (θ-blind), or planner (an
+    ablation that lets θ-specific behaviour leak into the trajectory baseline)"""
+    explorer_epsilon: float = 0.3
+    """share of uniform actions of the explorer that generates the blind predictor's data"""
     paper_weight: float = 0.05
     """weight of the eq. (11) MSE term in the predictor's loss"""
     eval_episodes: int = 64
@@ -105,7 +119,8 @@ class TrainConfig:
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
         for name in ("drqn_iterations", "collect_episodes", "grad_steps", "batch_episodes", "replay_episodes",
-                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step"):
+                     "predictor_episodes", "predictor_steps", "predictor_batch", "eval_episodes", "n_step",
+                     "blind_episodes", "blind_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
         for name in ("pretrain_episodes", "pretrain_steps", "demo_episodes"):  # 0 of all three: pure ε-greedy RL
@@ -113,12 +128,14 @@ class TrainConfig:
                 raise ValueError(f"{name} must be non-negative")
         if self.eta is not None and self.eta < 0:
             raise ValueError("eta must be non-negative")
+        if self.blind_agent not in BLIND_AGENTS:
+            raise ValueError(f"blind_agent must be one of {', '.join(BLIND_AGENTS)}, got {self.blind_agent!r}")
 
 
 PRESETS: dict[str, TrainConfig] = {
     "quick": TrainConfig(preset="quick", pretrain_episodes=8, pretrain_steps=60, drqn_iterations=40, grad_steps=2,
                          replay_episodes=200, predictor_episodes=32, predictor_steps=60, predictor_batch=8,
-                         eval_episodes=8, checkpoint_every_s=20.0),
+                         blind_episodes=32, blind_steps=60, eval_episodes=8, checkpoint_every_s=20.0),
     "full": TrainConfig(preset="full"),
 }
 
@@ -179,6 +196,20 @@ def run_episodes(scenario: Scenario, policy, n_per_theta: int, rng: np.random.Ge
             break
     r = lambda x: x.reshape(*shape, *x.shape[1:])  # noqa: E731
     return Episodes(r(z), r(actions), r(rewards), r(length), r(terminated))
+
+
+def agent_episodes(scenario: Scenario, agent, n_per_theta: int, seed: int) -> Episodes:
+    """``n_per_theta`` episodes of every θ by a recorder ``agent``, through the recorder's simulator
+    (one generator per (seed, θ, episode); episode indices offset past any recording's)."""
+    from recorder.simulate import simulate
+
+    n_theta = scenario.n_theta
+    thetas = np.repeat(np.arange(n_theta), n_per_theta)
+    r = simulate(scenario, agent, thetas, np.tile(np.arange(n_per_theta), n_theta) + BLIND_EPISODE_OFFSET, seed=seed)
+    shape = (n_theta, n_per_theta)
+    return Episodes(z=np.maximum(r.z, 0).reshape(*shape, -1), actions=np.maximum(r.actions, 0).reshape(*shape, -1),
+                    rewards=r.reward[:, 1:].astype(np.float32).reshape(*shape, -1), length=r.length.reshape(shape),
+                    terminated=r.terminated.reshape(shape))
 
 
 def drqn_policy(drqn: DRQN, mode: str, rng: np.random.Generator, epsilon: float = 0.0, eta: float = 1.0):
@@ -362,13 +393,14 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
     eta = resolved["eta"]
     arch = architecture(scenario, config)
     torch.manual_seed(config.seed)
-    drqn, predictor = build_models(arch, seed=config.seed)
+    drqn, predictor, blind = build_models(arch, seed=config.seed)
     target = copy.deepcopy(drqn).requires_grad_(False)
     opt = torch.optim.Adam(drqn.parameters(), lr=config.lr)
     popt = torch.optim.Adam(predictor.parameters(), lr=config.predictor_lr)
+    bopt = torch.optim.Adam(blind.parameters(), lr=config.predictor_lr)
     replay = Replay(scenario.n_theta, config.replay_episodes, scenario.horizon)
-    curves: dict[str, list] = {"drqn": [], "predictor": []}
-    it0, pstep0, elapsed0 = 0, 0, 0.0
+    curves: dict[str, list] = {"drqn": [], "predictor": [], "blind": []}
+    it0, pstep0, bstep0, elapsed0 = 0, 0, 0, 0.0
 
     ckpt_path = out / CHECKPOINT_FILE
     if resume:
@@ -383,18 +415,22 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
         drqn.load_state_dict(ck["drqn"])
         target.load_state_dict(ck["target"])
         predictor.load_state_dict(ck["predictor"])
+        blind.load_state_dict(ck["blind"])
         opt.load_state_dict(ck["opt"])
         popt.load_state_dict(ck["popt"])
+        bopt.load_state_dict(ck["bopt"])
         replay.load_state_dict(ck["replay"])
         curves = {k: [np.asarray(v) for v in ck["curves"][k]] for k in curves}
-        it0, pstep0, elapsed0 = int(ck["iteration"]), int(ck["predictor_step"]), float(ck["elapsed_s"])
+        it0, pstep0, bstep0 = int(ck["iteration"]), int(ck["predictor_step"]), int(ck["blind_step"])
+        elapsed0 = float(ck["elapsed_s"])
     last_ckpt = time.perf_counter()
 
-    def checkpoint(it: int, pstep: int) -> None:
+    def checkpoint(it: int, pstep: int, bstep: int = 0) -> None:
         torch.save({"scenario_sha256": scenario.sha256, "config": resolved, "iteration": it, "predictor_step": pstep,
-                    "elapsed_s": elapsed0 + time.perf_counter() - t_start,
+                    "blind_step": bstep, "elapsed_s": elapsed0 + time.perf_counter() - t_start,
                     "drqn": drqn.state_dict(), "target": target.state_dict(), "predictor": predictor.state_dict(),
-                    "opt": opt.state_dict(), "popt": popt.state_dict(), "replay": replay.state_dict(),
+                    "blind": blind.state_dict(), "opt": opt.state_dict(), "popt": popt.state_dict(),
+                    "bopt": bopt.state_dict(), "replay": replay.state_dict(),
                     "curves": {k: [torch.as_tensor(v) for v in vals] for k, vals in curves.items()}},
                    out / (CHECKPOINT_FILE + ".tmp"))
         (out / (CHECKPOINT_FILE + ".tmp")).replace(ckpt_path)
@@ -439,42 +475,59 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
                 last_ckpt = time.perf_counter()
     drqn.eval().requires_grad_(False)
 
+    cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
+
+    def fit(model: Predictor, optimiser, data: Replay, n_steps: int, step0: int, key: int, label: str,
+            at_checkpoint) -> None:
+        """Train a predictor ensemble on ``data`` for ``n_steps`` (cosine learning-rate decay)."""
+        nonlocal last_ckpt
+        with tqdm(total=n_steps, initial=step0, desc=f"{label} {scenario.name}", unit="step",
+                  disable=not progress) as bar:
+            for step in range(step0, n_steps):
+                rng = _rng(config.seed, key, step)
+                for g in optimiser.param_groups:
+                    g["lr"] = float(config.predictor_lr * 0.5 * (1 + np.cos(np.pi * step / n_steps)))
+                ce, mse, bce = predictor_losses(model, data.sample(config.predictor_batch, rng), cells_rc)
+                optimiser.zero_grad(set_to_none=True)
+                (ce + config.paper_weight * mse + bce).sum().backward()
+                optimiser.step()
+                curves[label].append(np.stack([np.full(scenario.n_theta, step), ce.detach().numpy(),
+                                               mse.detach().numpy(), bce.detach().numpy()]))
+                bar.update(1)
+                bar.set_postfix(ce=f"{ce.mean():.3f}", mse=f"{mse.mean():.3f}", end=f"{bce.mean():.3f}")
+                if time.perf_counter() - last_ckpt > config.checkpoint_every_s:
+                    at_checkpoint(step + 1)
+                    last_ckpt = time.perf_counter()
+        model.eval().requires_grad_(False)
+
     # 2. prediction model on trajectories of π_θ = softmax(η Q_θ)
     data_rng = _rng(config.seed, 2)
-    chunks = [run_episodes(scenario, drqn_policy(drqn, "boltzmann", data_rng, eta=eta), n, data_rng)
-              for n in _chunks(config.predictor_episodes, 256)]
     data = Replay(scenario.n_theta, config.predictor_episodes, scenario.horizon)
-    for ch in chunks:
-        data.add(ch)
-    cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
-    with tqdm(total=config.predictor_steps, initial=pstep0, desc=f"predictor {scenario.name}", unit="step",
-              disable=not progress) as bar:
-        for step in range(pstep0, config.predictor_steps):
-            rng = _rng(config.seed, 3, step)
-            for g in popt.param_groups:
-                g["lr"] = float(config.predictor_lr * 0.5 * (1 + np.cos(np.pi * step / config.predictor_steps)))
-            ce, mse, bce = predictor_losses(predictor, data.sample(config.predictor_batch, rng), cells_rc)
-            popt.zero_grad(set_to_none=True)
-            (ce + config.paper_weight * mse + bce).sum().backward()
-            popt.step()
-            curves["predictor"].append(np.stack([np.full(scenario.n_theta, step), ce.detach().numpy(),
-                                                 mse.detach().numpy(), bce.detach().numpy()]))
-            bar.update(1)
-            bar.set_postfix(ce=f"{ce.mean():.3f}", mse=f"{mse.mean():.3f}", end=f"{bce.mean():.3f}")
-            if time.perf_counter() - last_ckpt > config.checkpoint_every_s:
-                checkpoint(config.drqn_iterations, step + 1)
-                last_ckpt = time.perf_counter()
-    predictor.eval().requires_grad_(False)
+    for n in _chunks(config.predictor_episodes, 256):
+        data.add(run_episodes(scenario, drqn_policy(drqn, "boltzmann", data_rng, eta=eta), n, data_rng))
+    fit(predictor, popt, data, config.predictor_steps, pstep0, 3, "predictor",
+        lambda step: checkpoint(config.drqn_iterations, step, bstep0))
 
-    # 3. evaluation: greedy DRQN against the planner, on the same episode seeds
+    # 3. behaviour-blind prediction model on trajectories of the θ-blind explorer
+    from recorder.agents import make_agent
+
+    options = {"epsilon": config.explorer_epsilon} if config.blind_agent == "explorer" else {}
+    blind_data = Replay(scenario.n_theta, config.blind_episodes, scenario.horizon)
+    blind_data.add(agent_episodes(scenario, make_agent(config.blind_agent, scenario, eta, **options),
+                                  config.blind_episodes, config.seed))
+    fit(blind, bopt, blind_data, config.blind_steps, bstep0, 6, "blind",
+        lambda step: checkpoint(config.drqn_iterations, config.predictor_steps, step))
+
+    # 4. evaluation: greedy DRQN against the planner, on the same episode seeds
     metrics = evaluate(scenario, drqn, eta, config.eval_episodes, config.seed)
     with torch.no_grad():
-        ce, mse, bce = predictor_losses(predictor, data.sample(min(64, config.predictor_episodes), _rng(config.seed, 5)),
-                                        cells_rc)
-    metrics |= {"predictor_ce": float(ce.mean()), "predictor_mse": float(mse.mean()), "predictor_end_bce": float(bce.mean()),
-                "train_time_s": elapsed0 + time.perf_counter() - t_start}
-    checkpoint(config.drqn_iterations, config.predictor_steps)
-    save_bank(out, scenario, drqn, predictor, eta=eta, xi=config.xi, likelihood=config.likelihood,
+        for name, model, d in (("predictor", predictor, data), ("blind", blind, blind_data)):
+            ce, mse, bce = predictor_losses(model, d.sample(64, _rng(config.seed, 5)), cells_rc)
+            metrics |= {f"{name}_ce": float(ce.mean()), f"{name}_mse": float(mse.mean()),
+                        f"{name}_end_bce": float(bce.mean())}
+    metrics["train_time_s"] = elapsed0 + time.perf_counter() - t_start
+    checkpoint(config.drqn_iterations, config.predictor_steps, config.blind_steps)
+    save_bank(out, scenario, drqn, predictor, blind, eta=eta, xi=config.xi, likelihood=config.likelihood,
               architecture=arch, train_config=resolved, seed=config.seed, metrics=metrics)
     return out
 
@@ -507,11 +560,13 @@ def _write_curves(path: Path, curves: dict[str, list]) -> None:
         frames.append(pl.DataFrame({
             "phase": "drqn", "step": d[:, 0].reshape(-1).astype(np.int64), "theta": np.tile(np.arange(n_theta), len(d)),
             "episode_return": d[:, 1].reshape(-1), "td_loss": d[:, 2].reshape(-1), "epsilon": d[:, 3].reshape(-1)}))
-    if curves["predictor"]:
-        d = np.stack(curves["predictor"])
+    for phase in ("predictor", "blind"):
+        if not curves[phase]:
+            continue
+        d = np.stack(curves[phase])
         n_theta = d.shape[2]
         frames.append(pl.DataFrame({
-            "phase": "predictor", "step": d[:, 0].reshape(-1).astype(np.int64),
+            "phase": phase, "step": d[:, 0].reshape(-1).astype(np.int64),
             "theta": np.tile(np.arange(n_theta), len(d)), "predictor_ce": d[:, 1].reshape(-1),
             "predictor_mse": d[:, 2].reshape(-1), "predictor_end_bce": d[:, 3].reshape(-1)}))
     if frames:

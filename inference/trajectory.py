@@ -1,8 +1,14 @@
-"""Baseline ``trajectory`` (Trajectory Likelihood Estimation): the prediction model (I) alone.
+"""Baseline ``trajectory`` (Trajectory Likelihood Estimation): a prediction model of the maze alone.
 
-The posterior factor of a step is Σ_a ϑ_θ(Z_r | Z_0:r-1, a) · 1/|A|: the unobserved action is weighted
-uniformly instead of by the behaviour model (II), so the person's perception of the layout plays no
-part; only how observations follow each other under θ does. It uses the bank's predictor.
+The posterior factor of a step is Σ_a ϑ_θ(Z_r | Z_0:r-1, a) · 1/|A| · (1 - P_θ(end at r-1 | Z_0:r-1)):
+the unobserved action weighted uniformly, with the bank's *blind* predictor, trained on trajectories of
+the θ-blind ``explorer`` agent, whose actions never depend on θ. So neither the weights nor the
+training data carry the person's θ-specific behaviour; what is left is how observations (and the
+episode's end) follow each other under θ's dynamics and sensing. Its exact limit is ``exact-blind``.
+
+``trajectory-pi`` is an ablation: the same uniform weighting over the predictor that learned from
+trajectories of π_θ (the paper's training data for (I)). It is *not* behaviour-blind: that predictor
+learned where π_θ goes under each θ, and its end head learned when π_θ stops.
 """
 
 from __future__ import annotations
@@ -16,17 +22,19 @@ from .learned import LearnedMethod
 from .methods import register_method
 
 
-class TrajectoryMethod(LearnedMethod):
-    """Eq. (13) with π_θ replaced by the uniform distribution over actions."""
-
-    name = "trajectory"
-    uniform_behaviour = True
-
-
 def make_trajectory(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
-                    likelihood: str | None = None, xi: float | None = None, **_) -> TrajectoryMethod:
-    """Factory of method ``trajectory`` (η plays no part)."""
-    return TrajectoryMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi)
+                    likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
+    """Factory of method ``trajectory``: the blind predictor, uniform actions (η plays no part)."""
+    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
+                         predictor="blind", behaviour="uniform")
+
+
+def make_trajectory_pi(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
+                       likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
+    """Factory of the ablation ``trajectory-pi``: the predictor trained on π_θ, uniform actions."""
+    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
+                         predictor="policy", behaviour="uniform")
 
 
 register_method("trajectory", make_trajectory)
+register_method("trajectory-pi", make_trajectory_pi)

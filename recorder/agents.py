@@ -4,6 +4,11 @@ current observation (and what the person knows besides) to actions.
 - ``planner``: perceives the layout as θ and knows what it has rescued, not where it is; acts by
   a_k ~ softmax(η · Q*_θ(z_k, rescued_k, ·)).
 - ``random``: uniform actions.
+- ``explorer``: does not know θ. Each episode it guesses a layout θ' uniformly at random, heads for
+  θ''s injuries and back by θ''s planner (counting as rescued the sites it *observes* itself on),
+  with a share ε of uniform actions. Its actions never depend on the true θ, so its trajectories
+  carry the maze's dynamics and sensing under θ but no θ-specific behaviour: the training data of the
+  behaviour-blind ``trajectory`` baseline.
 
 ``drqn`` (the learned policy) and ``human`` (keyboard) are added by other modules through
 :func:`register_agent`.
@@ -71,7 +76,40 @@ class RandomAgent:
         return act
 
 
-_AGENTS: dict[str, Callable[..., Agent]] = {"planner": PlannerAgent, "random": RandomAgent}
+class ExplorerAgent:
+    """A θ-blind explorer: per episode a uniformly drawn layout guess θ', softmax(η Q*_θ'(z, m', ·))
+    over its own believed rescues m' (the θ' sites it has observed itself on), mixed with uniform
+    actions at rate ``epsilon``. The first step's uniform draws θ' (and is rescaled to drive that
+    step's action), so an episode stays a function of its own uniforms."""
+
+    name = "explorer"
+
+    def __init__(self, scenario: Scenario, eta: float, epsilon: float = 0.3):
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"explorer epsilon must be in [0, 1], got {epsilon}")
+        self.scenario, self.eta, self.epsilon = scenario, float(eta), float(epsilon)
+        self.q = planner_q(scenario)
+
+    def begin(self, thetas: np.ndarray) -> Policy:
+        n_theta = self.scenario.n_theta
+        site_bit = self.scenario.world.site_bit  # [Θ, F]
+        guess: np.ndarray | None = None  # θ' per episode [E]
+        believed = np.zeros(len(thetas), dtype=np.int64)  # m' per episode [E]
+
+        def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:
+            nonlocal guess, believed
+            if guess is None:
+                scaled = u * n_theta
+                guess = np.minimum(scaled.astype(np.int64), n_theta - 1)
+                u = scaled - guess
+            believed = believed | site_bit[guess, z]
+            p = (1.0 - self.epsilon) * boltzmann(self.q[guess, believed, z], self.eta) + self.epsilon / 4
+            return sample_categorical(p, u)
+
+        return act
+
+
+_AGENTS: dict[str, Callable[..., Agent]] = {"planner": PlannerAgent, "random": RandomAgent, "explorer": ExplorerAgent}
 
 
 def register_agent(name: str, factory: Callable[..., Agent]) -> None:

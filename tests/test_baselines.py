@@ -1,4 +1,5 @@
-"""The baselines: `trajectory` (prediction model alone) and `supervised` (a recurrent classifier)."""
+"""The baselines: `trajectory` (a behaviour-blind prediction model), its ablation `trajectory-pi`, and
+`supervised` (a recurrent classifier)."""
 
 import json
 import shutil
@@ -23,6 +24,10 @@ def test_trajectory_weights_the_action_uniformly(rescue, rescue_recordings):
     traj = make_method("trajectory", rescue)
     learned = make_method("learned", rescue)
     assert isinstance(traj, LearnedMethod) and traj.name == "trajectory"
+    assert traj._pred is traj.bank.blind and traj._drqn is None  # the explorer-trained predictor, no DRQN
+    pi = make_method("trajectory-pi", rescue)
+    assert pi.name == "trajectory-pi" and pi._pred is pi.bank.predictor and pi._drqn is None
+    assert make_method("learned", rescue, behaviour="uniform").name == "trajectory-pi"
     z = np.array([rescue.world.index_of[tuple(ep.observations[k])] for ep in eps for k in (0, 1)]).reshape(4, 2)
     state, _ = traj.start(z[:, 0])
     _, ll = traj.step(state, z[:, 1], None)
@@ -97,3 +102,56 @@ def test_supervised_bank_round_trip_and_errors(tiny_bank, tiny, tmp_path):
         load_supervised(folder, tiny)
     with pytest.raises(BankError, match="no supervised baseline"):
         load_supervised(tiny_bank, tiny)
+
+
+def _posteriors(method, episodes) -> np.ndarray:
+    """Every step's posterior of every episode, stacked: [Σ (T+1), Θ]."""
+    return np.concatenate([t.posterior for t in run_batch(method, episodes)])
+
+
+def test_trajectory_baseline_is_invariant_to_the_theta_blind_policy_that_made_its_data(tmp_path, tiny, tiny_recordings):
+    """Blind predictors trained on two different θ-independent policies (the explorer and uniform random
+    actions) give the same mean P(true θ) as each other and as `exact-blind` on planner recordings, within
+    0.025; one trained on the θ-dependent planner is more than 0.025 above `exact-blind` and farther from
+    its posteriors (behaviour leaks into it), so a leak would not go unnoticed. Measured at seeds 3, 4, 5:
+    blind models within 0.014 of exact-blind, the planner-trained one 0.033-0.052 above."""
+    from inference.bank import load_bank
+    from inference.train import preset, train
+
+    full = [read(p) for p in tiny_recordings]
+    episodes = [ep.without_ground_truth() for ep in full]
+    truth = np.concatenate([np.full(ep.n_steps + 1, ep.ground_truth.theta) for ep in full])
+    p_true = lambda post: float(post[np.arange(len(post)), truth].mean())  # noqa: E731
+    tv = lambda p, q: float(0.5 * np.abs(p - q).sum(axis=1).mean())  # noqa: E731  mean total variation per step
+    exact_blind = _posteriors(make_method("exact-blind", tiny), episodes)
+    assert np.allclose(_posteriors(make_method("exact", tiny, behaviour="uniform"), episodes), exact_blind)
+    assert p_true(_posteriors(make_method("exact", tiny), episodes)) > p_true(exact_blind) + 0.05  # behaviour informs
+    post = {}
+    for agent in ("explorer", "random", "planner"):
+        config = preset("quick", seed=3, blind_agent=agent, blind_episodes=512, blind_steps=800, drqn_iterations=5,
+                        pretrain_steps=5, predictor_steps=5)
+        bank = load_bank(train(tiny, tmp_path / agent, config, progress=False), tiny)
+        post[agent] = _posteriors(LearnedMethod(tiny, bank, predictor="blind", behaviour="uniform"), episodes)
+    for agent in ("explorer", "random"):
+        assert abs(p_true(post[agent]) - p_true(exact_blind)) < 0.025, agent
+        assert tv(post[agent], exact_blind) < tv(post["planner"], exact_blind), agent
+    assert abs(p_true(post["explorer"]) - p_true(post["random"])) < 0.025
+    assert p_true(post["planner"]) > p_true(exact_blind) + 0.025
+
+
+def test_explorer_actions_do_not_depend_on_theta(rescue):
+    """Fed the same observations and uniforms, the explorer acts the same whatever the true θ it is told,
+    and it guesses different layouts in different episodes."""
+    from recorder.agents import ExplorerAgent
+
+    gen = np.random.default_rng(0)
+    agent = ExplorerAgent(rescue, rescue.eta)
+    n = 64
+    a, b = agent.begin(np.zeros(n, dtype=np.int64)), agent.begin(np.arange(n) % rescue.n_theta)
+    for _ in range(20):
+        z = gen.integers(0, rescue.world.n_free, n)
+        rescued = gen.integers(0, rescue.world.n_masks, n)
+        u = gen.random(n)
+        assert np.array_equal(a(z, rescued, u), b(z, np.zeros(n, dtype=np.int64), u))
+    guesses = np.minimum((np.random.default_rng(1).random(n) * rescue.n_theta).astype(int), rescue.n_theta - 1)
+    assert len(np.unique(guesses)) > 10

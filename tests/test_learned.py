@@ -64,7 +64,7 @@ def test_ensemble_matches_per_theta_reference():
             feat = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][actions[m]])
             assert torch.allclose(logits[m], linear(pred.categorical, m, feat), atol=1e-5)
             assert torch.allclose(mean[m], linear(pred.mean, m, feat), atol=1e-5)
-            assert torch.allclose(end[m], linear(pred.end, m, hp)[..., 0], atol=1e-5)
+            assert torch.allclose(end[m], linear(pred.end, m, torch.relu(linear(pred.end_fc, m, hp)))[..., 0], atol=1e-5)
             feat_none = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][NO_ACTION])
             assert torch.allclose(logits_all[m, :, :, NO_ACTION], linear(pred.categorical, m, feat_none), atol=1e-5)
         assert torch.allclose(torch.cat([q_half, q_rest], dim=2), q, atol=1e-6)
@@ -82,7 +82,7 @@ def test_quick_preset_trains_a_complete_bank(tiny_bank, tiny):
     import polars as pl
 
     curves = pl.read_parquet(tiny_bank / "curves.parquet")
-    assert set(curves["phase"]) == {"drqn", "predictor"} and set(curves["theta"]) == set(range(6))
+    assert set(curves["phase"]) == {"drqn", "predictor", "blind"} and set(curves["theta"]) == set(range(6))
 
 
 def test_pure_rl_without_demonstrations(tiny, tmp_path):
