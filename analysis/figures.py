@@ -14,7 +14,9 @@ import polars as pl
 from . import metrics as M
 from . import results as R
 
-METHOD_COLORS = {"exact": "#333333", "learned": "#d62728", "trajectory": "#1f77b4", "supervised": "#2ca02c"}
+METHOD_COLORS = {"exact": "#333333", "exact-blind": "#999999", "learned": "#d62728", "trajectory": "#1f77b4",
+                 "trajectory-pi": "#9ecae1", "supervised": "#2ca02c"}
+METHOD_STYLES = {"exact": "--", "exact-blind": "--"}  # the exact limits dashed, the methods solid
 _FALLBACK = ("#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf")
 
 
@@ -46,7 +48,7 @@ def fig_p_true(by_step: pl.DataFrame, path: Path, title: str = "Average true-con
     for i, (method,) in enumerate(by_step.select(R.METHOD).unique(maintain_order=True).iter_rows()):
         d = by_step.filter(pl.col(R.METHOD) == method).sort(R.STEP)
         c = _color(method, i)
-        ax.plot(d[R.STEP], d["mean_p_true"], color=c, label=method, lw=2)
+        ax.plot(d[R.STEP], d["mean_p_true"], color=c, label=method, lw=2, ls=METHOD_STYLES.get(method, "-"))
         ax.fill_between(d[R.STEP], d["mean_p_true_lo"], d["mean_p_true_hi"], color=c, alpha=0.15, lw=0)
     ax.set(xlabel="step k", ylabel="mean P(true θ | Z₀:ₖ)", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
@@ -64,7 +66,8 @@ def fig_cells(cells: pl.DataFrame, path: Path, options: dict[str, str] | None = 
     for ax, label in zip(axes[0], labels):
         for i, method in enumerate(methods):
             d = cells.filter((pl.col("cell") == label) & (pl.col(R.METHOD) == method)).sort(R.STEP)
-            ax.plot(d[R.STEP], d["mean_p_true_option"], color=_color(method, i), label=method, lw=2)
+            ax.plot(d[R.STEP], d["mean_p_true_option"], color=_color(method, i), label=method, lw=2,
+                    ls=METHOD_STYLES.get(method, "-"))
         ax.set(title=f"cell {label}" + (f" ({options[label]})" if options and label in options else ""),
                xlabel="step k", ylim=(0, 1.02))
         ax.grid(alpha=0.3)
@@ -109,8 +112,10 @@ def fig_trajectory(frame: pl.DataFrame, scenario, observations: np.ndarray, path
     return _save(fig, path)
 
 
-def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA, title: str = "Ablation of the Boltzmann η") -> Path:
-    """Fig. 5: mean P(true θ) per step for each behaviour-model η."""
+def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA, title: str = "Ablation of the Boltzmann η",
+            reference: pl.DataFrame | None = None, reference_label: str = "exact-blind") -> Path:
+    """Fig. 5: mean P(true θ) per step for each behaviour-model η; ``reference`` (a
+    ``metrics.p_true_by_step`` frame of one method) is drawn dashed, as the behaviour-blind limit."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     etas = sorted(by_step[eta_col].unique().to_list())
@@ -118,6 +123,9 @@ def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA, title: str 
     for i, eta in enumerate(etas):
         d = by_step.filter(pl.col(eta_col) == eta).sort(R.STEP)
         ax.plot(d[R.STEP], d["mean_p_true"], color=cmap(i / max(1, len(etas) - 1)), lw=2, label=f"η = {eta:g}")
+    if reference is not None:
+        d = reference.sort(R.STEP)
+        ax.plot(d[R.STEP], d["mean_p_true"], color="#999999", lw=2, ls="--", label=reference_label)
     ax.set(xlabel="step k", ylabel="mean P(true θ | Z₀:ₖ)", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)

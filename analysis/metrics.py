@@ -17,6 +17,7 @@ from . import results as R
 # what identifies one posterior trace: the same recording can be replayed by several methods and η
 TRACE_KEY = (R.RECORDING, R.METHOD, R.ETA, R.USE_ACTIONS)
 Z_95 = 1.959963984540054
+HEADLINE_STEPS = (14, 30, 50, 100)
 
 
 def _lazy(frame: pl.DataFrame | pl.LazyFrame) -> pl.LazyFrame:
@@ -36,13 +37,19 @@ def at_steps(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int]) -> pl.Laz
 
 
 def _mean_band(col: str, name: str) -> list[pl.Expr]:
-    mean, sem = pl.col(col).mean(), pl.col(col).std() / pl.col(col).count().sqrt()
-    return [mean.alias(name), (mean - Z_95 * sem).alias(f"{name}_lo"), (mean + Z_95 * sem).alias(f"{name}_hi"),
-            pl.col(col).count().alias("recordings")]
+    """The mean of ``col`` (values in [0, 1]) with a 95 % Wilson score interval: a mean p of n values
+    in [0, 1] has variance at most p(1 - p) / n, so the interval of a proportion bounds it, and it
+    stays inside [0, 1] where the normal approximation (mean ± 1.96 s/√n) crosses 1 near certainty."""
+    p, n = pl.col(col).mean(), pl.col(col).count()
+    z2n = Z_95 ** 2 / n
+    centre = (p + z2n / 2) / (1 + z2n)
+    half = Z_95 / (1 + z2n) * (p * (1 - p) / n + z2n / (4 * n)).sqrt()
+    return [p.alias(name), (centre - half).alias(f"{name}_lo"), (centre + half).alias(f"{name}_hi"),
+            n.alias("recordings")]
 
 
 def p_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Mean P(true θ) at each step with a 95 % confidence band (normal approximation): Fig. 4."""
+    """Mean P(true θ) at each step with a 95 % Wilson score band (see :func:`_mean_band`): Fig. 4."""
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).pipe(R.collect))
 
@@ -52,7 +59,7 @@ def mean_p_true(frame, steps: Sequence[int], by: Sequence[str] = (R.METHOD,)) ->
     return p_true_by_step(frame, steps, by).select(*by, R.STEP, "mean_p_true", "recordings")
 
 
-def headline(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+def headline(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
     """One row per group, one column ``p_true@k`` per step, and the mean over steps 1..100."""
     wide = (mean_p_true(frame, steps, by)
             .with_columns(pl.format("p_true@{}", pl.col(R.STEP)).alias("_col"))
@@ -64,6 +71,33 @@ def mean_p_true_1_100(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
     """Mean P(true θ) over steps 1..100 per group (column ``mean_p_true_1_100``): the headline's summary figure."""
     return (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).sort(*by).pipe(R.collect))
+
+
+# the paper's comparison: each method beside the exact filter that has the same information
+COMPARISON_PAIRS = (("learned", "exact"), ("trajectory", "exact-blind"))
+
+
+def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
+    """The paper's headline, each method beside its exact limit: mean P(true θ) over steps 1..100 of
+    ``learned`` and ``exact`` (behaviour modelled), ``trajectory`` and ``exact-blind`` (behaviour
+    ignored), the ratio of each method to its limit, and the two gaps: ``gap_methods`` = learned −
+    trajectory (what modelling behaviour buys the learned method) and ``gap_limits`` = exact −
+    exact-blind (what it can buy at most, given the data). One row per group of ``by``."""
+    means = mean_p_true_1_100(frame, by=(*by, R.METHOD))
+    names = [m for pair in COMPARISON_PAIRS for m in pair]
+    missing = set(names) - set(means[R.METHOD].to_list())
+    if missing:
+        raise ValueError(f"the comparison needs results of methods {', '.join(sorted(missing))}")
+    wide = means.filter(pl.col(R.METHOD).is_in(names)).pivot(on=R.METHOD, index=list(by) or None,
+                                                             values="mean_p_true_1_100")
+    if not by:
+        wide = wide.select(names)
+    return wide.select(
+        *by, *names,
+        *[(pl.col(m) / pl.col(limit)).alias(f"{m}/{limit}") for m, limit in COMPARISON_PAIRS],
+        (pl.col("learned") - pl.col("trajectory")).alias("gap_methods"),
+        (pl.col("exact") - pl.col("exact-blind")).alias("gap_limits"),
+    )
 
 
 def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
@@ -79,14 +113,14 @@ def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str
             .sort(*by, "cell", R.STEP).pipe(R.collect))
 
 
-def map_accuracy(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+def map_accuracy(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
     """Fraction of recordings whose MAP θ is the true θ at each of ``steps``."""
     return (at_steps(frame, steps).filter(pl.col(R.THETA_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg((pl.col(R.THETA_MAP) == pl.col(R.THETA_TRUE)).mean().alias("map_accuracy"))
             .sort(*by, R.STEP).pipe(R.collect))
 
 
-def calibration(frame, steps: Sequence[int] = (14, 50, 100), by: Sequence[str] = (R.METHOD,),
+def calibration(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,),
                 eps: float = 1e-12) -> pl.DataFrame:
     """Brier score Σθ (P(θ) − [θ = true])² and log loss −log P(true θ) (floored at ``eps``), means."""
     brier = (pl.col(R.POSTERIOR) * pl.col(R.POSTERIOR)).arr.sum() - 2 * pl.col(R.P_TRUE) + 1

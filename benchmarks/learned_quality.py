@@ -2,8 +2,9 @@
 
 For planner and drqn recordings of a scenario (10 per θ, a seed unused in training), prints the mean
 over steps 1..100 of the average true-θ probability (a finished episode's last posterior carried to
-step 100) for `exact` and `learned` with both likelihoods, and their ratios; and the bank's greedy
-DRQN / planner return ratio per θ. Usage: python benchmarks/learned_quality.py [--bank DIR]
+step 100) for `exact` and `learned` with both likelihoods, and their ratios; the behaviour-blind pair
+`trajectory` / `exact-blind` (and the ablation `trajectory-pi`); and the bank's greedy DRQN / planner
+return ratio per θ. Usage: python benchmarks/learned_quality.py [--bank DIR]
 """
 
 from __future__ import annotations
@@ -60,7 +61,8 @@ def main() -> None:
             variants = [("exact", {}), ("learned/categorical", {"likelihood": "categorical"})]
             variants += [(f"learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
                          for xi in args.xi]
-            for name, kwargs in variants:
+            blind_variants = [("exact-blind", {}), ("trajectory", {}), ("trajectory-pi", {})]
+            for name, kwargs in variants + blind_variants:
                 method = make_method(name.split("/")[0], scenario, bank=args.bank, **kwargs)
                 t0 = time.perf_counter()
                 traces = run_batch(method, blind, use_actions=args.use_actions)
@@ -71,6 +73,8 @@ def main() -> None:
                       f"  ({time.perf_counter() - t0:.1f} s for {len(paths)} recordings)")
             for name, _ in variants[1:]:
                 print(f"  {agent_name:7s} {name:20s} ratio to exact: {scores[name] / scores['exact']:.3f}")
+            for name, _ in blind_variants[1:]:
+                print(f"  {agent_name:7s} {name:20s} ratio to exact-blind: {scores[name] / scores['exact-blind']:.3f}")
 
 
 if __name__ == "__main__":

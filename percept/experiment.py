@@ -2,7 +2,9 @@
 
 1. A fixed ground truth (cells 1 and 3 empty, 2 and 4 walls, 5 an injury) and one 14-step
    trajectory: per-cell posteriors over time (Fig. 1) and its rerun timeline.
-2. Every configuration × N trajectories through every method over 100 steps (Figs. 3 and 4).
+2. Every configuration × N trajectories through every method over 100 steps (Figs. 3 and 4), and
+   the paper's comparison: each method beside its exact limit (``learned`` / ``exact`` with the
+   behaviour modelled, ``trajectory`` / ``exact-blind`` with it ignored).
 3. The behaviour model's η at inference swept over the same trajectories (Fig. 5), and the grid of the
    simulated human's η against the model's η.
 
@@ -44,6 +46,15 @@ def _record(scenario, agent_name: str, eta: float | None, thetas, episodes: int,
 
     agent = make_agent(agent_name, scenario, eta)
     return [read(p) for p in record(scenario, agent, list(thetas), episodes, seed, out, config)]
+
+
+def headline_sentence(row: dict) -> str:
+    """One line of the paper's comparison from a row of :func:`analysis.metrics.comparison`."""
+    return (f"headline (mean P(true θ), steps 1-100): learned {row['learned']:.3f} vs exact {row['exact']:.3f} "
+            f"(ratio {row['learned/exact']:.3f}); trajectory {row['trajectory']:.3f} vs exact-blind "
+            f"{row['exact-blind']:.3f} (ratio {row['trajectory/exact-blind']:.3f}); modelling behaviour adds "
+            f"{row['gap_methods']:+.3f} (learned − trajectory) of an attainable {row['gap_limits']:+.3f} "
+            f"(exact − exact-blind)")
 
 
 def run_paper(exp: PaperExperiment, progress=print) -> Path:
@@ -119,6 +130,8 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
                  .select(R.THETA_TRUE, *exp.methods).sort(R.THETA_TRUE))
     sections.append(("Mean P(true θ) over steps 1-100, per configuration", markdown_table(per_theta)))
     timings["main"] = time.perf_counter() - t
+    if all(m in exp.methods for pair in M.COMPARISON_PAIRS for m in pair):
+        progress(headline_sentence(M.comparison(main).row(0, named=True)))
 
     # 3. η at inference (Fig. 5), and the simulated human's η against the model's η
     t = time.perf_counter()
@@ -127,9 +140,12 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     eta_frames = [infer(episodes, m, eta)[0] for m in exp.eta_methods for eta in exp.etas]
     ablation = pl.concat(eta_frames, how="diagonal_relaxed")
     R.write_results(ablation, out / "results_eta.parquet")
+    blind = main.filter(pl.col(R.METHOD) == "exact-blind")
+    reference = M.p_true_by_step(blind) if blind.height else None
     for m in exp.eta_methods:
         by = M.p_true_by_step(ablation.filter(pl.col(R.METHOD) == m), by=(R.METHOD, R.ETA))
-        figures[f"fig5_{m}"] = F.fig_eta(by, out / f"fig5_eta_{m}.png", title=f"Ablation of the Boltzmann η: {m}")
+        figures[f"fig5_{m}"] = F.fig_eta(by, out / f"fig5_eta_{m}.png", title=f"Ablation of the Boltzmann η: {m}",
+                                         reference=reference, reference_label="exact-blind (behaviour ignored)")
     sections.append(("Fig. 5: η at inference", markdown_table(M.headline(ablation, by=(R.METHOD, R.ETA)))))
 
     grid_frames = []

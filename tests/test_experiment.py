@@ -34,7 +34,8 @@ def test_quick_paper_experiment_writes_results_figures_and_report(quick_experime
     assert sorted(eta[R.ETA].unique().to_list()) == [0.001, 0.01, 0.1, 1.0, 10.0, 100.0]
     grid = pl.read_parquet(out / "results_eta_grid.parquet")
     assert grid.select("human_eta", R.ETA).unique().height == 36
-    assert set(main_results[R.METHOD]) == {"exact", "learned", "trajectory", "supervised"}
+    assert set(main_results[R.METHOD]) == {"exact", "exact-blind", "learned", "trajectory", "trajectory-pi",
+                                           "supervised"}
     for name in ("fig1_trajectory_exact", "fig1_trajectory_learned", "fig3_cells", "fig4_p_true", "fig5_eta_exact",
                  "fig5_eta_learned", "fig5_eta_grid_exact"):
         w, h = png_size(out / f"{name}.png")
@@ -44,14 +45,27 @@ def test_quick_paper_experiment_writes_results_figures_and_report(quick_experime
     for fig in ("fig1_trajectory_learned.png", "fig3_cells.png", "fig4_p_true.png", "fig5_eta_learned.png"):
         assert f"]({fig})" in report
     assert "Runtime:" in report and "seeds" in report
-    for method in ("exact", "learned", "trajectory", "supervised"):
+    for method in ("exact", "exact-blind", "learned", "trajectory", "trajectory-pi", "supervised"):
         assert f"| {method} |" in report
+    assert "The paper's comparison" in report and "gap_methods" in report and "gap_limits" in report
     assert (out / "fig1.rrd").stat().st_size > 1000
+
+
+def test_quick_experiment_comparison_puts_each_method_beside_its_limit(quick_experiment):
+    """The comparison's numbers are the methods' own means, and behaviour matters to the exact filter."""
+    from analysis import metrics as M
+
+    main_results = pl.read_parquet(quick_experiment / "results.parquet")
+    row = M.comparison(main_results).row(0, named=True)
+    means = dict(M.mean_p_true_1_100(main_results).iter_rows())
+    assert row["learned"] == means["learned"] and row["exact-blind"] == means["exact-blind"]
+    assert abs(row["trajectory/exact-blind"] - means["trajectory"] / means["exact-blind"]) < 1e-12
+    assert row["gap_limits"] > 0.2  # the planner's behaviour carries information the observations alone do not
 
 
 def test_sharper_model_eta_identifies_theta_better(quick_experiment):
     """On planner trajectories (η = 10) the exact filter at η = 10 beats η = 0.001 by far; the learned
-    method gains too (less: at η → 0 it is the trajectory baseline, whose predictor learnt from π_θ)."""
+    method gains too (less: at η → 0 it is `trajectory-pi`, whose predictor learnt from π_θ)."""
     from analysis import metrics as M
 
     eta = pl.read_parquet(quick_experiment / "results_eta.parquet")

@@ -39,12 +39,23 @@ def test_p_true_by_step_carries_finished_episodes_forward():
     assert_frame_equal(got, expected)
 
 
-def test_confidence_band_is_mean_plus_minus_1_96_sem():
-    """The band at step 1: values 0.8 and 0.6, sem = std/√2."""
+def test_confidence_band_is_the_wilson_interval_of_the_mean():
+    """The band at step 1 (values 0.8 and 0.6: p = 0.7, n = 2) is the 95 % Wilson score interval."""
     row = M.p_true_by_step(results_frame(), [1]).row(0, named=True)
-    sem = np.std([0.8, 0.6], ddof=1) / np.sqrt(2)
-    assert np.isclose(row["mean_p_true_lo"], 0.7 - 1.959963984540054 * sem)
-    assert np.isclose(row["mean_p_true_hi"], 0.7 + 1.959963984540054 * sem)
+    z, p, n = 1.959963984540054, 0.7, 2
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    assert np.isclose(row["mean_p_true_lo"], centre - half) and np.isclose(row["mean_p_true_hi"], centre + half)
+
+
+def test_confidence_band_stays_inside_0_1_near_certainty():
+    """49 values at 1 and one at 0, where mean + 1.96 sem exceeds 1, give a band inside [0, 1] around the mean."""
+    values = [1.0] * 49 + [0.0]
+    frame = pl.DataFrame({R.RECORDING: [f"r{i}" for i in range(50)], R.METHOD: "m", R.ETA: 1.0, R.USE_ACTIONS: False,
+                          R.STEP: 0, R.N_STEPS: 0, R.P_TRUE: values})
+    row = M.p_true_by_step(frame, [0]).row(0, named=True)
+    assert np.mean(values) + 1.96 * np.std(values, ddof=1) / np.sqrt(50) > 1.0  # the normal band would cross 1
+    assert 0.0 <= row["mean_p_true_lo"] < row["mean_p_true"] < row["mean_p_true_hi"] <= 1.0
 
 
 def test_headline_table():

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 HELP = "reproduce the paper's experiments (figures and report)"
-ALL_METHODS = ("exact", "learned", "trajectory", "supervised")
+ALL_METHODS = ("exact", "exact-blind", "learned", "trajectory", "trajectory-pi", "supervised")
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,8 @@ class Config:
     recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
     """recording files and folders (searched for *.mcap)"""
     method: str = "exact"
-    """posterior method: exact (or learned, trajectory, supervised with a model bank)"""
+    """posterior method: exact or exact-blind (the exact filter with behaviour modelled or ignored), or with a
+    model bank learned, trajectory (behaviour-blind baseline), trajectory-pi (ablation), supervised"""
     out: Path = Path("results.parquet")
     """parquet file of one row per (recording, method, step)"""
     rrd: Path | None = None
@@ -36,6 +37,9 @@ class Config:
     fill_to_horizon: bool = False
     """carry each finished episode's last row forward to the scenario's horizon (column ``ended`` marks
     the copies), so a plain group_by over steps counts every recording at every step"""
+    behaviour: str = field(default="boltzmann", metadata={"choices": ("boltzmann", "uniform")})
+    """behaviour model (II) of exact and learned: boltzmann (softmax(η Q_θ)) or uniform (actions ignored:
+    exact becomes exact-blind, learned becomes trajectory-pi)"""
     batch_size: int = 512
     """recordings replayed together in one vectorised batch"""
     seed: int = 0
@@ -114,7 +118,7 @@ def infer(config: Config, quiet: bool = False):
     if not paths:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
     episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=quiet)]
-    options = {"bank": config.bank, "seed": config.seed}
+    options = {"bank": config.bank, "seed": config.seed, "behaviour": config.behaviour}
     if config.likelihood is not None:
         options["likelihood"] = config.likelihood
     return infer_episodes(episodes, config.method, config.eta, config.use_actions, config.prior, config.batch_size,
