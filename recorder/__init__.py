@@ -3,11 +3,12 @@
 from ._version import __version__
 from .agents import Agent, agent_names, make_agent, register_agent
 from .recording import Episode, GroundTruth, RecordingError, RecordingWriter, find_recordings, read
-from .scenario import ACTION_NAMES, Scenario, ScenarioError, World, load_scenario, parse_scenario, shipped_scenarios
+from .scenario import (ACTION_NAMES, Scenario, ScenarioError, ScenarioWarning, World, load_scenario, parse_scenario,
+                       shipped_scenarios)
 from .simulate import Rollouts, record, rollout, simulate
 
 __all__ = [
     "ACTION_NAMES", "Agent", "Episode", "GroundTruth", "RecordingError", "RecordingWriter", "Rollouts",
-    "Scenario", "ScenarioError", "World", "__version__", "agent_names", "find_recordings", "load_scenario",
+    "Scenario", "ScenarioError", "ScenarioWarning", "World", "__version__", "agent_names", "find_recordings", "load_scenario",
     "make_agent", "parse_scenario", "read", "record", "register_agent", "rollout", "shipped_scenarios", "simulate",
 ]

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 import tomllib
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -34,10 +37,29 @@ _DEFAULTS = {
     "human": {"eta": 10.0},
 }
 _TOP_KEYS = {"name", "grid", "cells", *_DEFAULTS}
+# a name becomes part of file names: letters, digits, '_', '-', '.', starting with a letter or digit
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+# (low, high) of every number, both inclusive; gamma's upper bound keeps value iteration short
+_RANGES = {
+    "dynamics.p_intended": (0.0, 1.0),
+    "observation.p_correct": (0.0, 1.0),
+    "reward.injury": (-1e6, 1e6),
+    "reward.step": (-1e6, 1e6),
+    "reward.exit": (-1e6, 1e6),
+    "reward.gamma": (0.0, 0.999),
+    "episode.horizon": (1, 10_000_000),
+    "human.eta": (0.0, 1e4),
+}
+MODEL_BYTES_LIMIT = 4 << 30
+"""The most memory a scenario's model tables (world, Q*, the exact filter) may need, in bytes."""
 
 
 class ScenarioError(ValueError):
     """A scenario file is malformed; the message names the file and the field or grid line."""
+
+
+class ScenarioWarning(UserWarning):
+    """A scenario is valid but some of its episodes cannot end as intended (an unreachable injury)."""
 
 
 @dataclass(frozen=True)
@@ -166,10 +188,19 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             )
         return parse_scenario(ref.read_text(), origin=f"<shipped>/{name_or_path}.toml")
     try:
-        text = path.read_text()
+        data = path.read_bytes()
     except OSError as e:
-        raise ScenarioError(f"{path}: cannot read scenario file ({e.strerror})") from e
-    return parse_scenario(text, origin=str(path))
+        raise ScenarioError(f"{path}: cannot read scenario file ({e.strerror})") from None
+    return parse_scenario(decode_text(data, str(path)), origin=str(path))
+
+
+def decode_text(data: bytes, origin: str) -> str:
+    """``data`` as UTF-8 text, or a :class:`ScenarioError` naming ``origin`` and the first bad byte."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{origin}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}); "
+                            f"save the file as UTF-8") from None
 
 
 def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
@@ -188,6 +219,9 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
             raise fail(key, f"unknown key (expected one of {', '.join(sorted(_TOP_KEYS))})")
     if not isinstance(doc.get("name"), str) or not doc["name"]:
         raise fail("name", "missing or not a non-empty string")
+    if not NAME_PATTERN.fullmatch(doc["name"]):
+        raise fail("name", f"{doc['name']!r} is not a safe file name: use 1-64 letters, digits, '_', '-' or '.', "
+                           f"starting with a letter or digit")
     if not isinstance(doc.get("grid"), str):
         raise fail("grid", "missing or not a string")
 
@@ -251,6 +285,8 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
         for key, value in values[table].items():
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise fail(f"{table}.{key}", f"must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise fail(f"{table}.{key}", f"must be a finite number, got {value!r}")
 
     for field in ("dynamics.p_intended", "observation.p_correct", "reward.gamma"):
         table, key = field.split(".")
@@ -263,7 +299,16 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
         raise fail("episode.horizon", f"must be an integer of at least 1, got {horizon!r}")
     if values["human"]["eta"] < 0:
         raise fail("human.eta", f"must be non-negative, got {values['human']['eta']}")
-
+    for field, (low, high) in _RANGES.items():
+        table, key = field.split(".")
+        if not low <= values[table][key] <= high:
+            raise fail(field, f"must lie in [{low:g}, {high:g}], got {values[table][key]!r}")
+    needed = model_bytes(rows, cells)
+    if needed > MODEL_BYTES_LIMIT:
+        n_theta = math.prod(len(o) for _, o in cells)
+        raise fail("cells", f"{n_theta} configurations of this grid need about {needed / 2**30:.1f} GiB for their "
+                            f"model tables (configurations x rescued sets x cells x actions), over the limit of "
+                            f"{MODEL_BYTES_LIMIT / 2**30:.0f} GiB: use fewer uncertain cells or options")
     scenario = Scenario(
         name=doc["name"],
         grid=tuple(rows),
@@ -283,8 +328,46 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
     no_injury = np.flatnonzero(world.full_mask == 0)
     if no_injury.size:
         raise fail("grid", f"configuration θ={int(no_injury[0])} has no injury, so the episode would end at the start")
+    for message in unreachable_injuries(scenario, world):
+        warnings.warn(f"{origin}: grid: {message}", ScenarioWarning, stacklevel=2)
     object.__setattr__(scenario, "world", world)  # seed the cached_property
     return scenario
+
+
+def model_bytes(rows: list[str], cells: list[tuple[str, tuple[str, ...]]]) -> int:
+    """Bytes the model tables of a grid need at their peak, estimated from Θ (configurations), M
+    (rescued sets), F (free cells) and A = 4 actions: value iteration holds about ten [Θ, M, F, A]
+    arrays, the exact filter two [Θ, F, A, F] tables and a [Θ, 32, M, F] block state four times over."""
+    n_theta = math.prod(len(options) for _, options in cells)
+    n_free = sum(ch != WALL for row in rows for ch in row)
+    n_sites = sum(row.count(INJURY) for row in rows) + sum("injury" in options for _, options in cells)
+    n_masks = 1 << n_sites
+    return 8 * (10 * n_theta * n_masks * n_free * 4 + 9 * n_theta * n_free * n_free + 128 * n_theta * n_masks * n_free)
+
+
+def unreachable_injuries(scenario: Scenario, world: World) -> list[str]:
+    """One line per injury cell that some configuration walls off from the start (such episodes
+    cannot terminate and run to the horizon), naming the cell and the first such θ."""
+    n_theta, n_free = world.wall.shape
+    reach = np.zeros((n_theta, n_free), dtype=bool)
+    reach[:, world.start] = True
+    rows = np.arange(n_theta)[:, None, None]
+    for _ in range(n_free):
+        grown = reach | np.zeros_like(reach)
+        np.logical_or.at(grown, (np.broadcast_to(rows, world.next_pos.shape), world.next_pos),
+                         np.broadcast_to(reach[:, :, None], world.next_pos.shape))
+        if (grown == reach).all():
+            break
+        reach = grown
+    cut = (world.site_bit > 0) & ~reach  # [Θ, F]
+    out = []
+    for f in np.flatnonzero(cut.any(axis=0)):
+        thetas = np.flatnonzero(cut[:, f])
+        r, c = (int(v) for v in world.cells_rc[f])
+        where = "the start S is walled in" if not reach[thetas[0]].sum() > 1 else "it is walled off from the start S"
+        out.append(f"the injury at row {r + 1}, column {c + 1} cannot be reached under {len(thetas)} of {n_theta} "
+                   f"configurations (first θ={int(thetas[0])}: {where}); those episodes run to the horizon")
+    return out
 
 
 @dataclass(frozen=True, eq=False)

@@ -95,3 +95,45 @@ def test_tiny_world_tables(tiny):
     open_theta = [t for t in range(tiny.n_theta) if tiny.theta_cells(t)["1"] != "wall"]
     assert (w.next_pos[wall_theta, start, right] == start).all()
     assert (w.next_pos[open_theta, start, right] == cell1).all()
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace('name = "t"', 'name = "../x"'), "name: '../x' is not a safe file name"),
+    (lambda t: t.replace('name = "t"', 'name = "a/b"'), "name: 'a/b' is not a safe file name"),
+    (lambda t: t + "[reward]\ninjury = nan\n", "reward.injury: must be a finite number, got nan"),
+    (lambda t: t + "[reward]\nstep = inf\n", "reward.step: must be a finite number, got inf"),
+    (lambda t: t + "[human]\neta = nan\n", "human.eta: must be a finite number"),
+    (lambda t: t + "[human]\neta = inf\n", "human.eta: must be a finite number"),
+    (lambda t: t + "[reward]\ngamma = 0.9999\n", "reward.gamma: must lie in [0, 0.999]"),
+    (lambda t: t + "[episode]\nhorizon = 100000000000\n", "episode.horizon: must lie in [1, 1e+07]"),
+])
+def test_unsafe_names_and_numbers_are_refused(edit, message):
+    """Names that would leave --out and non-finite or out-of-range numbers name the field."""
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(edit(BASE), origin="bad.toml")
+    assert str(e.value).startswith("bad.toml: ") and message in str(e.value)
+
+
+def test_too_large_a_scenario_is_refused_before_allocating():
+    """9 cells of 3 options: the size estimate and the limit are in the message, nothing is built."""
+    grid = "#S123456789H#"
+    text = f'name = "big"\ngrid = """\n{grid}\n"""\n' + "".join(
+        f'[cells.{i}]\noptions = ["empty", "wall", "injury"]\n' for i in range(1, 10))
+    with pytest.raises(ScenarioError, match=r"big\.toml: cells: 19683 configurations .* GiB .* limit of 4 GiB"):
+        parse_scenario(text, origin="big.toml")
+
+
+def test_non_utf8_scenario_file_is_a_clear_error(tmp_path):
+    """A Latin-1 comment or a binary file fails with the file name and the offending byte."""
+    p = tmp_path / "latin1.toml"
+    p.write_bytes(("# caf\xe9\n" + BASE).encode("latin-1"))
+    with pytest.raises(ScenarioError, match=r"latin1\.toml: not UTF-8 text \(byte 0xe9 at offset 5\)"):
+        load_scenario(p)
+
+
+def test_unreachable_injury_warns_naming_the_cell():
+    """A configuration that walls the injury off from the start gives a warning naming the cell."""
+    from recorder import ScenarioWarning
+
+    with pytest.warns(ScenarioWarning, match=r"injury at row 2, column 4 cannot be reached under 1 of 2"):
+        parse_scenario(BASE, origin="w.toml")
