@@ -8,24 +8,29 @@ off (no footer) and failing with a :class:`RecordingError` that names the file a
 
 from __future__ import annotations
 
+import io
 import struct
 import time
+import warnings
+import zlib
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import orjson
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from . import topics
 from ._version import __version__
-from .scenario import ACTION_NAMES, Scenario, ScenarioError, parse_scenario
+from .scenario import ACTION_NAMES, Scenario, ScenarioError, ScenarioWarning, decode_text, parse_scenario
 
 
 class RecordingError(ValueError):
@@ -147,7 +152,8 @@ class Episode:
 
     ``observations`` [T+1, 2] (row, col) for z_0..z_T; ``actions`` [T] (None when the file has no
     ``/action``); ``end_reason`` is None when the file was cut off before its end; ``recovered`` says
-    the file had no footer and was read up to its last complete chunk.
+    the file had no footer and was read up to its last complete chunk. ``damage`` describes a corrupt
+    record (with its byte offset) where reading stopped; the episode holds every step before it.
     """
 
     path: Path
@@ -159,6 +165,7 @@ class Episode:
     ground_truth: GroundTruth | None
     recovered: bool
     channel_counts: dict[str, int] = field(default_factory=dict)
+    damage: str | None = None
 
     @property
     def n_steps(self) -> int:
@@ -183,69 +190,185 @@ class Episode:
         return replace(self, ground_truth=None)
 
 
-_CUT_ERRORS = (McapError, struct.error, EOFError, ValueError)
+_MAGIC = b"\x89MCAP0\r\n"
+_PARSE_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, IndexError, KeyError,
+                 OverflowError, MemoryError)
+_FOOTER_TAIL = 9 + 20 + len(_MAGIC)  # footer record (opcode, length, 20-byte body) and the closing magic
+
+
+class _Stop(Exception):
+    """Reading stops at byte ``offset``: the file is cut off there (``cut``) or a record is corrupt."""
+
+    def __init__(self, offset: int, why: str, cut: bool):
+        super().__init__(why)
+        self.offset, self.why, self.cut = offset, why, cut
+
+
+def _inflate(chunk: Chunk, offset: int) -> bytes:
+    """The checked, decompressed records of ``chunk`` (at byte ``offset``); output is never
+    preallocated from the header, so a corrupt size cannot exhaust memory."""
+    limit = max(1 << 20, 1024 * len(chunk.data))
+    if chunk.uncompressed_size > limit:
+        raise _Stop(offset, f"chunk at byte {offset} claims {chunk.uncompressed_size} bytes uncompressed", False)
+    try:
+        if chunk.compression == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(chunk.data)
+        elif chunk.compression == "lz4":
+            import lz4.frame
+
+            data = lz4.frame.decompress(chunk.data)
+        elif chunk.compression == "":
+            data = chunk.data
+        else:
+            raise _Stop(offset, f"chunk at byte {offset} has unknown compression {chunk.compression[:20]!r}", False)
+    except _Stop:
+        raise
+    except Exception as e:  # noqa: BLE001 - zstd and lz4 raise their own error types for bad input
+        raise _Stop(offset, f"chunk at byte {offset} does not decompress ({type(e).__name__})", False) from None
+    if len(data) != chunk.uncompressed_size:
+        raise _Stop(offset, f"chunk at byte {offset} decompresses to {len(data)} bytes, its header says "
+                            f"{chunk.uncompressed_size}", False)
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Stop(offset, f"chunk at byte {offset} fails its CRC check", False)
+    return data
+
+
+def _records(data: bytes) -> Iterator[tuple[int, object]]:
+    """(byte offset, record) of every data-section record of an MCAP file in memory, chunks opened
+    and checked (CRC); a :class:`_Stop` where the file is cut off or a record is corrupt. The
+    summary section is walked but not parsed; a ``None`` record marks the footer."""
+    n = len(data)
+    laid_out = n >= 8 + _FOOTER_TAIL and data.endswith(_MAGIC) and data[-_FOOTER_TAIL] == Opcode.FOOTER
+    pos, in_summary = 8, False
+    while True:
+        if pos + 9 > n:
+            raise _Stop(pos, f"cut off at byte {pos}", cut=not laid_out)
+        opcode, length = data[pos], int.from_bytes(data[pos + 1: pos + 9], "little")
+        body = data[pos + 9: pos + 9 + length]
+        if pos + 9 + length > n:
+            raise _Stop(pos, f"cut off at byte {pos}" if not laid_out else
+                        f"record at byte {pos} claims {length} bytes, past the end of the file", cut=not laid_out)
+        if opcode == Opcode.FOOTER:
+            yield pos, None
+            return
+        try:
+            if in_summary:
+                pass
+            elif opcode == Opcode.DATA_END:
+                in_summary = True
+            elif opcode == Opcode.CHUNK:
+                inner = _inflate(Chunk.read(ReadDataStream(io.BytesIO(body))), pos)
+                for record in _chunk_records(inner, pos):
+                    yield pos, record
+            elif opcode == Opcode.ATTACHMENT:
+                record = Attachment.read(ReadDataStream(io.BytesIO(body)))
+                crc = int.from_bytes(body[-4:], "little")
+                if crc and zlib.crc32(body[:-4]) != crc:
+                    raise _Stop(pos, f"attachment at byte {pos} fails its CRC check", False)
+                yield pos, record
+            elif opcode == Opcode.METADATA:
+                yield pos, Metadata.read(ReadDataStream(io.BytesIO(body)))
+            elif opcode in (Opcode.CHANNEL, Opcode.MESSAGE):
+                yield pos, _parse_inner(opcode, body)
+        except _Stop:
+            raise
+        except _PARSE_ERRORS as e:
+            raise _Stop(pos, f"record at byte {pos} is corrupt ({type(e).__name__})", False) from None
+        pos += 9 + length
+
+
+def _parse_inner(opcode: int, body: bytes):
+    stream = ReadDataStream(io.BytesIO(body))
+    return Channel.read(stream) if opcode == Opcode.CHANNEL else Message.read(stream, len(body))
+
+
+def _chunk_records(data: bytes, offset: int) -> Iterator[object]:
+    pos, n = 0, len(data)
+    while pos < n:
+        if pos + 9 > n:
+            raise _Stop(offset, f"chunk at byte {offset} holds a cut record", False)
+        opcode, length = data[pos], int.from_bytes(data[pos + 1: pos + 9], "little")
+        if pos + 9 + length > n:
+            raise _Stop(offset, f"chunk at byte {offset} holds a cut record", False)
+        if opcode in (Opcode.CHANNEL, Opcode.MESSAGE):
+            yield _parse_inner(opcode, data[pos + 9: pos + 9 + length])
+        pos += 9 + length
 
 
 def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
     """Read the recording at ``path``.
 
     The scenario comes from the file's ``scenario.toml`` attachment unless ``scenario`` is given (in
-    which case its hash must match the file's). Raises :class:`RecordingError` for a file that is not
-    MCAP, lacks ``/observation`` or holds malformed messages.
+    which case its hash must match the file's). Every chunk's CRC is checked. A file cut off (a
+    killed writer) or with a corrupt chunk reads back up to the last intact chunk before the cut, the
+    episode marked cut there (``recovered``, ``end_reason`` None, ``damage`` naming the byte offset of
+    a corrupt record). Raises :class:`RecordingError`, naming the file, for a file that is not MCAP,
+    is cut or corrupt before its first observation, or holds malformed messages.
     """
     path = Path(path)
     try:
-        fh = open(path, "rb")
+        with open(path, "rb") as fh:
+            data = fh.read()
     except OSError as e:
-        raise RecordingError(f"{path}: cannot open ({e.strerror})") from e
+        raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
+    if not data.startswith(_MAGIC):
+        raise RecordingError(f"{path}: not an MCAP file (its first bytes are {data[:8]!r})")
     channels: dict[int, str] = {}
     messages: dict[str, list[dict]] = {}
     metadata: dict[str, str] | None = None
     scenario_text: str | None = None
     complete = False
-    n_records = 0
-    with fh:
-        head = fh.read(8)
-        if head != b"\x89MCAP0\r\n":
-            raise RecordingError(f"{path}: not an MCAP file (its first bytes are {head[:8]!r})")
-        fh.seek(0)
-        try:
-            for record in StreamReader(fh, record_size_limit=1 << 30).records:
-                n_records += 1
-                if isinstance(record, Message):
-                    topic = channels.get(record.channel_id)
-                    if topic is None:
-                        raise RecordingError(f"{path}: message on unknown channel {record.channel_id}")
-                    try:
-                        messages.setdefault(topic, []).append(orjson.loads(record.data))
-                    except orjson.JSONDecodeError as e:
-                        raise RecordingError(f"{path}: {topic} message is not JSON ({e})") from None
-                elif isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                elif isinstance(record, Metadata) and record.name == topics.SESSION_METADATA:
-                    metadata = dict(record.metadata)
-                elif isinstance(record, Attachment) and record.name == topics.SCENARIO_ATTACHMENT:
-                    scenario_text = record.data.decode()
-                elif isinstance(record, Footer):
-                    complete = True
-                elif isinstance(record, Schema):
-                    pass
-        except RecordingError:
-            raise
-        except _CUT_ERRORS:
-            if n_records == 0:
-                raise RecordingError(f"{path}: MCAP file holds no readable record") from None
-    return _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered=not complete)
+    stop: _Stop | None = None
+    try:
+        for offset, record in _records(data):
+            if record is None:
+                complete = True
+            elif isinstance(record, Message):
+                topic = channels.get(record.channel_id)
+                if topic is None:
+                    raise RecordingError(f"{path}: message on unknown channel {record.channel_id} (byte {offset})")
+                try:
+                    message = orjson.loads(record.data)
+                except orjson.JSONDecodeError as e:
+                    raise RecordingError(f"{path}: {topic} message is not JSON ({e})") from None
+                if not isinstance(message, dict):
+                    raise RecordingError(f"{path}: {topic} message is not a JSON object")
+                messages.setdefault(topic, []).append(message)
+            elif isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Metadata) and record.name == topics.SESSION_METADATA:
+                metadata = dict(record.metadata)
+            elif isinstance(record, Attachment) and record.name == topics.SCENARIO_ATTACHMENT:
+                try:
+                    scenario_text = decode_text(record.data, f"{path}:{topics.SCENARIO_ATTACHMENT}")
+                except ScenarioError as e:
+                    raise RecordingError(str(e)) from None
+    except _Stop as e:
+        stop = e
+    if stop is not None:
+        missing = ("its percept.session metadata" if metadata is None else
+                   f"its {topics.SCENARIO_ATTACHMENT} attachment" if scenario_text is None and scenario is None else
+                   f"its first {topics.OBSERVATION}" if not messages.get(topics.OBSERVATION) else None)
+        if missing is not None:
+            what = "file is cut off" if stop.cut else "file is corrupt"
+            raise RecordingError(f"{path}: {what} at byte {stop.offset} ({stop.why}), before {missing}")
+    damage = None if stop is None or stop.cut else stop.why
+    return _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered=not complete,
+                          damage=damage)
 
 
-def _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered) -> Episode:
+def _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered, damage=None) -> Episode:
     if metadata is None:
         raise RecordingError(f"{path}: no {topics.SESSION_METADATA} metadata record: not a percept recording")
     if scenario is None:
         if scenario_text is None:
             raise RecordingError(f"{path}: no {topics.SCENARIO_ATTACHMENT} attachment and no scenario given")
         try:
-            scenario = parse_scenario(scenario_text, origin=f"{path}:{topics.SCENARIO_ATTACHMENT}")
+            with warnings.catch_warnings():  # the recorder warned already, when it used the scenario
+                warnings.simplefilter("ignore", ScenarioWarning)
+                scenario = parse_scenario(scenario_text, origin=f"{path}:{topics.SCENARIO_ATTACHMENT}")
         except ScenarioError as e:
             raise RecordingError(str(e)) from None
     recorded_sha = metadata.get("scenario_sha256")
@@ -278,8 +401,7 @@ def _build_episode(path, scenario, channels, messages, metadata, scenario_text, 
 
     end_reason = None
     if messages.get(topics.EPISODE_END):
-        end = messages[topics.EPISODE_END][-1]
-        end_reason = end.get("reason")
+        end_reason = messages[topics.EPISODE_END][-1].get("reason")
         if end_reason not in topics.END_REASONS:
             raise RecordingError(f"{path}: {topics.EPISODE_END}.reason {end_reason!r} is not one of {topics.END_REASONS}")
 
@@ -288,12 +410,11 @@ def _build_episode(path, scenario, channels, messages, metadata, scenario_text, 
         gt = messages[topics.GT_THETA][0]
         if not isinstance(gt.get("theta"), int) or not 0 <= gt["theta"] < scenario.n_theta:
             raise RecordingError(f"{path}: {topics.GT_THETA}.theta {gt.get('theta')!r} is not a configuration of {scenario.name!r}")
+        if not isinstance(gt.get("cells"), dict):
+            raise RecordingError(f"{path}: {topics.GT_THETA}.cells is missing or not an object")
         positions = rescued = rewards = None
         if messages.get(topics.GT_STATE):
-            states = sorted(messages[topics.GT_STATE], key=lambda m: m["step"])[: n_steps + 1]
-            positions = np.array([(m["row"], m["col"]) for m in states], dtype=np.int64)
-            rescued = np.array([len(m["rescued"]) for m in states], dtype=np.int64)
-            rewards = np.array([m["reward"] for m in states], dtype=np.float64)
+            positions, rescued, rewards = _ground_truth_states(path, messages[topics.GT_STATE], n_steps)
         truth = GroundTruth(theta=gt["theta"], cells=dict(gt["cells"]), positions=positions,
                             rescued_counts=rescued, rewards=rewards)
 
@@ -302,7 +423,22 @@ def _build_episode(path, scenario, channels, messages, metadata, scenario_text, 
         counts[topic] = len(msgs)
     return Episode(path=path, scenario=scenario, observations=obs[:, 1:].copy(), actions=actions,
                    end_reason=end_reason, metadata=metadata, ground_truth=truth, recovered=recovered,
-                   channel_counts=dict(counts))
+                   channel_counts=dict(counts), damage=damage)
+
+
+def _ground_truth_states(path: Path, msgs: list[dict], n_steps: int):
+    """(positions [T+1, 2], rescued counts [T+1], rewards [T+1]) of the ``/ground_truth/state`` messages."""
+    for i, m in enumerate(msgs):
+        for key, kind in (("step", int), ("row", int), ("col", int), ("rescued", list), ("reward", int | float)):
+            if key not in m:
+                raise RecordingError(f"{path}: {topics.GT_STATE} message {i} lacks field {key!r}")
+            if isinstance(m[key], bool) or not isinstance(m[key], kind):
+                raise RecordingError(f"{path}: {topics.GT_STATE} message {i}: field {key!r} has the wrong type "
+                                     f"({type(m[key]).__name__})")
+    states = sorted(msgs, key=lambda m: m["step"])[: n_steps + 1]
+    return (np.array([(m["row"], m["col"]) for m in states], dtype=np.int64).reshape(-1, 2),
+            np.array([len(m["rescued"]) for m in states], dtype=np.int64),
+            np.array([m["reward"] for m in states], dtype=np.float64))
 
 
 def _table(path: Path, topic: str, msgs: list[dict], keys: tuple[str, ...]) -> np.ndarray:
