@@ -45,10 +45,9 @@ def write_curves_rrd(bank: Path, rrd: Path) -> Path:
     """The training curves of the bank folder ``bank`` as an ``.rrd`` file."""
     from inference.train import CURVES_FILE  # torch is loaded already: this runs after training
 
-    from .timeline import open_stream
+    from .timeline import close_stream, open_stream
 
-    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint())
+    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint(), atomic=True)
     log_curves(rec, pl.read_parquet(Path(bank) / CURVES_FILE))
-    rec.flush()
-    rec.disconnect()
+    close_stream(rec, rrd)
     return Path(rrd)

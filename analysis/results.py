@@ -103,10 +103,18 @@ def traces_to_frame(traces: Sequence, eta: float | None = None, use_actions: boo
 
 
 def write_results(frame: pl.DataFrame, path: str | Path) -> Path:
-    """Write the results table to parquet (zstd)."""
+    """Write the results table to parquet (zstd), under a temporary name renamed when complete, so a
+    failure never leaves a half-written file."""
+    import os
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    frame.write_parquet(path, compression="zstd")
+    part = path.with_name(f".{path.name}.part")
+    try:
+        frame.write_parquet(part, compression="zstd")
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
     return path
 
 

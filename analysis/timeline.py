@@ -179,11 +179,16 @@ def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int =
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(state="expanded"), collapse_panels=False)
 
 
+def _part(rrd: Path) -> Path:
+    return Path(rrd).with_name(f".{Path(rrd).name}.part")
+
+
 def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
-                default_blueprint=None, strict: bool | None = None):
+                default_blueprint=None, strict: bool | None = None, atomic: bool = False):
     """A rerun recording stream sinking where the user asked: an ``.rrd`` file, a spawned viewer,
     and/or a viewer at ``connect``. ``strict`` sets rerun's strict mode (None leaves it as it is).
-    Returns None when none was asked for."""
+    With ``atomic`` the file is written under a temporary name that :func:`close_stream` renames,
+    so a failure never leaves a half-written ``.rrd``. Returns None when none was asked for."""
     if rrd is None and not spawn and connect is None:
         return None
     import rerun as rr
@@ -195,7 +200,7 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
     sinks = []
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(rrd)))
+        sinks.append(rr.FileSink(str(_part(rrd) if atomic else rrd)))
     if connect is not None:
         sinks.append(rr.GrpcSink(connect))
     if spawn:
@@ -203,6 +208,16 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
         sinks.append(rr.GrpcSink())
     rec.set_sinks(*sinks, default_blueprint=default_blueprint)
     return rec
+
+
+def close_stream(rec, rrd: Path | None) -> None:
+    """Flush and disconnect ``rec`` (writing the .rrd footer), then give an atomic .rrd its name."""
+    import os
+
+    rec.flush()
+    rec.disconnect()
+    if rrd is not None and _part(rrd).exists():
+        os.replace(_part(rrd), rrd)
 
 
 def log_traces(rec, traces: Sequence, progress=None) -> list[str]:

@@ -6,6 +6,7 @@ import argparse
 import importlib
 import signal
 import sys
+import warnings
 
 from recorder._version import __version__
 
@@ -45,10 +46,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_from_args(module.Config, ns)
     except ValueError as e:
-        parser.error(f"{ns.command}: {e}")
+        print(f"percept {ns.command}: error: {e}", file=sys.stderr)
+        return 2
     signal.signal(signal.SIGTERM, _interrupt)
-    from recorder import RecordingError, ScenarioError
+    from recorder import RecordingError, ScenarioError, ScenarioWarning
 
+    def one_line_warning(message, category, filename, lineno, file=None, line=None):
+        print(f"percept {ns.command}: warning: {message}", file=sys.stderr)
+
+    previous = warnings.showwarning
+    warnings.showwarning = one_line_warning
+    warnings.simplefilter("default", ScenarioWarning)
     try:
         return int(module.run(config) or 0)
     except KeyboardInterrupt:
@@ -57,6 +65,17 @@ def main(argv: list[str] | None = None) -> int:
     except (CommandError, RecordingError, ScenarioError) as e:
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)
         return 2
+    except ValueError as e:
+        if type(e).__name__ != "BankError":
+            raise
+        print(f"percept {ns.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the disk filled up, a folder vanished: name the file, no traceback
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"percept {ns.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    finally:
+        warnings.showwarning = previous
 
 
 if __name__ == "__main__":

@@ -52,7 +52,7 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     from analysis import metrics as M
     from analysis import results as R
     from analysis.report import markdown_table, summary_sections, write_report
-    from analysis.timeline import blueprint, log_trace, open_stream
+    from analysis.timeline import blueprint, close_stream, log_trace, open_stream
     from recorder import load_scenario
 
     from ._args import resolved
@@ -91,11 +91,10 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     fig1 = pl.concat(fig1_frames, how="diagonal_relaxed")
     R.write_results(fig1, out / "results_fig1.parquet")
     names = [f"fig1_{trace.method}" for trace in fig1_traces]
-    rec = open_stream("percept_experiment_fig1", out / "fig1.rrd", default_blueprint=blueprint(names))
+    rec = open_stream("percept_experiment_fig1", out / "fig1.rrd", default_blueprint=blueprint(names), atomic=True)
     for name, trace in zip(names, fig1_traces):
         log_trace(rec, trace, name)
-    rec.flush()
-    rec.disconnect()
+    close_stream(rec, out / "fig1.rrd")
     cells_cols = [f"cell{label}_{o}" for label, opts in scenario.cells for o in opts[1:]]
     sections.append((f"Fig. 1: per-cell posteriors on one {k}-step trajectory (θ = {theta_star})",
                      markdown_table(fig1.filter(pl.col(R.STEP).is_in([0, k // 2, k]))

@@ -43,6 +43,11 @@ class RecordingWriter:
     ``metadata`` goes into the ``percept.session`` record (values are stringified; dicts and lists as
     JSON). ``theta`` (ground truth) is written once under ``/ground_truth/theta`` when given.
     Use as a context manager, or call :meth:`close` with the end reason.
+
+    The file is written under a hidden temporary name (``.NAME.part`` beside ``path``) and renamed to
+    ``path`` once step 0 is flushed (or at :meth:`close`), so a file under its final name is readable
+    from its first byte on: a process killed earlier leaves only the ``.part`` file, which no reader
+    picks up.
     """
 
     def __init__(
@@ -56,7 +61,9 @@ class RecordingWriter:
     ):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
+        self._part = self.path.with_name(f".{self.path.name}.part")
+        self._file = open(self._part, "wb")
+        self.published = False
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
         self._writer.start(profile=topics.PROFILE, library=f"percept {__version__}")
         self._flush_every = max(1, int(flush_every_steps))
@@ -106,8 +113,15 @@ class RecordingWriter:
                                              "reward": float(reward)})
         self._write(topics.OBSERVATION, t, {"step": step, "row": int(observation[0]), "col": int(observation[1])})
         self.steps_written = step
-        if (step + 1) % self._flush_every == 0:
+        if (step + 1) % self._flush_every == 0 or not self.published:
             self._writer.flush()
+        if not self.published:
+            self._publish()
+
+    def _publish(self) -> None:
+        """Give the file its final name (what it holds so far is flushed)."""
+        self._part.replace(self.path)
+        self.published = True
 
     def close(self, reason: str, log_time_ns: int | None = None) -> None:
         """Write ``/episode_end`` with ``reason`` and finish the file (summary and footer). Idempotent."""
@@ -119,6 +133,8 @@ class RecordingWriter:
         self._write(topics.EPISODE_END, t, {"step": max(self.steps_written, 0), "reason": reason})
         self._writer.finish()
         self._file.close()
+        if not self.published:
+            self._publish()
         self.closed = True
 
     def __enter__(self) -> RecordingWriter:

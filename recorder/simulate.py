@@ -98,7 +98,12 @@ def simulate(scenario: Scenario, agent: Agent, thetas: np.ndarray, episodes: np.
     return Rollouts(thetas, z, actions, pos, rescued, reward, length, terminated)
 
 
+ROLLOUT_BYTES_LIMIT = 1 << 30
+"""The most memory the pre-drawn uniforms of one recorded batch ([E, T+1, 3] float64) may take."""
+
+
 def recording_name(scenario: Scenario, agent: str, theta: int, episode: int, seed: int) -> str:
+    """File name of one recorded episode (the scenario name is validated as a safe file name)."""
     return f"{scenario.name}_{agent}_theta{theta:0{len(str(scenario.n_theta - 1))}d}_ep{episode:03d}_seed{seed}.mcap"
 
 
@@ -114,14 +119,27 @@ def record(
     flush_every_steps: int = 4,
     progress=None,
     step_period_ns: int = 100_000_000,
+    overwrite: bool = False,
 ) -> list[Path]:
     """Record ``episodes_per_theta`` episodes of every θ in ``thetas`` into ``out``, one MCAP file
     each, writing all episodes of a batch in lockstep. ``config`` (the resolved command config) goes
     into each file's metadata. A KeyboardInterrupt finishes every open file as ``interrupted``.
-    ``progress(episodes_finished, steps)`` is called after every step. Returns the paths written."""
+    ``progress(episodes_finished, steps)`` is called after every step. Returns the paths written.
+
+    Files appear under their final names only with z_0 flushed (see :class:`RecordingWriter`). An
+    existing file of the same name is a :class:`FileExistsError` before anything is written, unless
+    ``overwrite``. The batch shrinks so that its pre-drawn uniforms fit ``ROLLOUT_BYTES_LIMIT``."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     pairs = [(t, e) for t in thetas for e in range(episodes_per_theta)]
+    targets = [out / recording_name(scenario, agent.name, t, e, seed) for t, e in pairs]
+    if not overwrite:
+        existing = [p for p in targets if p.exists()]
+        if existing:
+            more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
+            raise FileExistsError(f"{existing[0]}: already exists{more}; pass --overwrite to replace, or choose "
+                                  f"another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    batch_size = max(1, min(batch_size, ROLLOUT_BYTES_LIMIT // ((scenario.horizon + 1) * 3 * 8)))
     world = scenario.world
     site_rc = [tuple(map(int, rc)) for rc in world.sites_rc]
     rescued_rc = [[site_rc[j] for j in range(len(site_rc)) if m >> j & 1] for m in range(world.n_masks)]
@@ -135,17 +153,25 @@ def record(
         episodes_b = np.array([e for _, e in batch])
         writers = []
         try:
-            for t, e in batch:
-                meta = {
-                    "agent": agent.name, "eta": agent.eta, "seed": seed, "episode": e,
-                    "horizon": scenario.horizon, "created_at": created.isoformat(), "config": config,
-                    "scenario_origin": scenario.origin,
-                }
-                path = out / recording_name(scenario, agent.name, t, e, seed)
-                writers.append(RecordingWriter(path, scenario, meta, theta=t, flush_every_steps=flush_every_steps,
-                                               start_time_ns=t0))
-                paths.append(path)
-            for b in rollout(scenario, agent, thetas_b, episodes_b, seed):
+            steps = rollout(scenario, agent, thetas_b, episodes_b, seed)
+            b = next(steps)  # step 0: each file is created with z_0 in it, flushed
+            z_rc, pos_rc = cells_rc[b.z], cells_rc[b.pos]
+            with signals_deferred():
+                for i, (t, e) in enumerate(batch):
+                    meta = {
+                        "agent": agent.name, "eta": agent.eta, "seed": seed, "episode": e,
+                        "horizon": scenario.horizon, "created_at": created.isoformat(), "config": config,
+                        "scenario_origin": scenario.origin,
+                    }
+                    path = targets[lo + i]
+                    w = RecordingWriter(path, scenario, meta, theta=t, flush_every_steps=flush_every_steps,
+                                        start_time_ns=t0)
+                    writers.append(w)
+                    w.write_step(0, z_rc[i], None, pos_rc[i], rescued_rc[b.rescued[i]], b.reward[i], t0)
+                    paths.append(path)
+            if progress is not None:
+                progress(0, len(batch))
+            for b in steps:
                 log_time = t0 + b.k * step_period_ns
                 z_rc, pos_rc = cells_rc[b.z], cells_rc[b.pos]
                 with signals_deferred():  # an interrupt lands between steps, never inside a record

@@ -21,6 +21,12 @@ class Config:
     episodes: int = 1
     """episodes per configuration"""
 
+    def __post_init__(self):
+        if self.episodes < 1:
+            raise ValueError("--episodes must be at least 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+
 
 def run(config: Config) -> int:
     import time
@@ -32,10 +38,14 @@ def run(config: Config) -> int:
     from . import infer as infer_cmd
     from . import record as record_cmd
 
+    from .._io import check_output_folder
+
+    check_output_folder(config.out, "--out")
     t0 = time.perf_counter()
     rec_dir = config.out / "recordings"
     record_cmd.run(record_cmd.Config(scenario=config.scenario, agent="planner", theta="all",
-                                     episodes=config.episodes, seed=config.seed, out=rec_dir))
+                                     episodes=config.episodes, seed=config.seed, out=rec_dir,
+                                     overwrite=True))
     infer_cfg = infer_cmd.Config(recordings=[rec_dir], method="exact", out=config.out / "results.parquet",
                                  rrd=config.out / "demo.rrd", seed=config.seed)
     infer_cmd.run(infer_cfg)

@@ -31,6 +31,8 @@ class Config:
     """model bank for the learned methods (default: the shipped one)"""
 
     def __post_init__(self):
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
         if self.agent not in ("planner", "drqn"):
             raise ValueError("--agent must be planner or drqn")
         if self.episodes is not None and self.episodes < 1:
@@ -40,6 +42,9 @@ class Config:
 def run(config: Config) -> int:
     from ..experiment import ETAS, PaperExperiment, run_paper
 
+    from .._io import check_output_folder
+
+    check_output_folder(config.out, "--out")
     methods = tuple(m.strip() for m in config.methods.split(",") if m.strip())
     eta_methods = tuple(m for m in methods if m in ("learned", "exact"))
     exp = PaperExperiment(

@@ -37,15 +37,27 @@ class Config:
     """recordings replayed together in one vectorised batch"""
     seed: int = 0
     """seed for any method that samples (the exact filter does not)"""
+    strict: bool = False
+    """stop at the first unreadable or damaged recording (default: report it by name and go on)"""
 
     def __post_init__(self):
+        from .._io import check_number
+
         if not self.recordings:
             raise ValueError("give at least one recording file or folder")
         if self.batch_size < 1:
             raise ValueError("--batch-size must be at least 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+        check_number("--eta", self.eta, 0.0, 1e4)
+        if self.prior is not None:
+            parse_prior(self.prior, None)
 
 
-def parse_prior(spec: str | None, n_theta: int):
+def parse_prior(spec: str | None, n_theta: int | None):
+    """The ``--prior`` weights [Θ] (comma-separated, or a JSON list in a file); a ValueError naming
+    the flag (and file) unless they are finite, non-negative, with a positive sum and, when
+    ``n_theta`` is given, one per configuration."""
     import json
 
     import numpy as np
@@ -53,9 +65,18 @@ def parse_prior(spec: str | None, n_theta: int):
     if spec is None:
         return None
     path = Path(spec)
-    values = json.loads(path.read_text()) if path.exists() else [float(v) for v in spec.split(",")]
-    prior = np.asarray(values, dtype=np.float64)
-    if prior.shape != (n_theta,):
+    where = f"--prior {spec}"
+    try:
+        if path.is_file():
+            values = json.loads(path.read_bytes().decode("utf-8"))
+        else:
+            values = [float(v) for v in spec.split(",")]
+        prior = np.asarray(values, dtype=np.float64)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError, TypeError) as e:
+        raise ValueError(f"{where}: expected comma-separated weights or a JSON list of numbers ({e})") from None
+    if prior.ndim != 1 or not np.isfinite(prior).all() or (prior < 0).any() or prior.sum() <= 0:
+        raise ValueError(f"{where}: weights must be finite, non-negative numbers with a positive sum")
+    if n_theta is not None and prior.shape != (n_theta,):
         raise ValueError(f"--prior has {prior.size} values, the scenario has {n_theta} configurations")
     return prior
 
@@ -75,7 +96,13 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
     from ..cli import CommandError
 
     groups: dict[tuple, list] = {}
+    by_name: dict[str, object] = {}
     for ep in episodes:
+        first = by_name.setdefault(ep.scenario.name, ep)
+        if first.scenario.sha256 != ep.scenario.sha256:
+            raise CommandError(f"{ep.path}: scenario {ep.scenario.name!r} ({ep.scenario.sha256[:12]}…) differs from the "
+                               f"scenario of the same name in {first.path} ({first.scenario.sha256[:12]}…); "
+                               f"infer them separately")
         ep_eta = eta if eta is not None else (ep.metadata_float("eta") or ep.scenario.eta)
         groups.setdefault((ep.scenario.sha256, ep_eta), []).append(ep)
     frames, traces = [], []
@@ -98,18 +125,47 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
     return pl.concat(frames, how="diagonal_relaxed"), traces
 
 
-def infer(config: Config, quiet: bool = False):
-    """Run the configured inference on the configured files; returns (results frame, traces)."""
+def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None):
+    """Read ``paths``; an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
+    when ``strict``, else it is passed to ``on_skip(path, message)`` and left out. A damaged file read
+    up to its damage is kept and also reported. Returns the episodes read."""
     from tqdm import tqdm
 
-    from recorder import find_recordings, read
+    from recorder import RecordingError, read
+
+    episodes = []
+    for p in tqdm(paths, desc="read", unit="file", disable=quiet):
+        try:
+            ep = read(p)
+        except RecordingError as e:
+            if strict:
+                raise
+            if on_skip is not None:
+                on_skip(p, f"skipped {e}")
+            continue
+        if ep.damage is not None:
+            message = f"{p}: {ep.damage}; replaying the {ep.n_steps} steps before it"
+            if strict:
+                raise RecordingError(message)
+            if on_skip is not None:
+                on_skip(p, message)
+        episodes.append(ep)
+    return episodes
+
+
+def infer(config: Config, quiet: bool = False, on_skip=None):
+    """Run the configured inference on the configured files; returns (results frame, traces).
+    Unreadable files go to ``on_skip(path, message)`` unless ``config.strict``."""
+    from recorder import find_recordings
 
     from ..cli import CommandError
 
     paths = find_recordings(config.recordings)
     if not paths:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
-    episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=quiet)]
+    episodes = read_all(paths, config.strict, quiet, on_skip)
+    if not episodes:
+        raise CommandError(f"none of the {len(paths)} recordings could be read")
     options = {"bank": config.bank, "seed": config.seed}
     if config.likelihood is not None:
         options["likelihood"] = config.likelihood
@@ -118,26 +174,44 @@ def infer(config: Config, quiet: bool = False):
 
 
 def run(config: Config) -> int:
+    import sys
+
     import polars as pl
     from tqdm import tqdm
 
     from analysis.results import P_TRUE, RECORDING, STEP, write_results
-    from analysis.timeline import blueprint, log_traces, open_stream
+    from analysis.timeline import blueprint, close_stream, log_traces, open_stream
+    from recorder import find_recordings
 
-    frame, traces = infer(config)
+    from .._io import check_output_file
+
+    inputs = find_recordings(config.recordings)
+    check_output_file(config.out, "--out", inputs)
+    if config.rrd is not None:
+        check_output_file(config.rrd, "--rrd", [*inputs, config.out])
+    skipped: list[str] = []
+
+    def on_skip(path, message):
+        if message.startswith("skipped"):
+            skipped.append(str(path))
+        print(f"percept infer: {message}", file=sys.stderr)
+
+    frame, traces = infer(config, on_skip=on_skip)
     write_results(frame, config.out)
     mean_p = frame.sort(STEP).group_by(RECORDING).agg(pl.col(P_TRUE).last())[P_TRUE].mean()
     summary = f"wrote {frame.height} rows for {len(traces)} recordings to {config.out}"
+    if skipped:
+        summary += f" ({len(skipped)} unreadable skipped)"
     if mean_p is not None:
         summary += f"; mean P(true θ) at the last step: {mean_p:.3f}"
     print(summary)
     names = [Path(t.episode.path).stem for t in traces]
-    rec = open_stream("percept_infer", config.rrd, config.spawn, config.connect, default_blueprint=blueprint(names))
+    rec = open_stream("percept_infer", config.rrd, config.spawn, config.connect, default_blueprint=blueprint(names),
+                      atomic=True)
     if rec is not None:
         with tqdm(total=len(traces), desc="rerun", unit="recording") as bar:
             log_traces(rec, traces, progress=bar.update)
-        rec.flush()
-        rec.disconnect()  # writes the .rrd footer
+        close_stream(rec, config.rrd)
         if config.rrd is not None:
             print(f"wrote rerun timeline to {config.rrd} (open with: rerun {config.rrd})")
     return 0

@@ -41,6 +41,8 @@ class Config:
     """live: model bank folder for learned methods (default: the bank shipped for the scenario)"""
 
     def __post_init__(self):
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
         if self.theta != "random":
             try:
                 if int(self.theta) < 0:

@@ -26,14 +26,21 @@ class Config:
     """Boltzmann η of the simulated human (default: the scenario's human.eta)"""
     flush_every_steps: int = 4
     """flush a chunk to disk every N steps: a killed recorder loses at most the last N steps"""
+    overwrite: bool = False
+    """replace existing recordings of the same name in --out (otherwise they are refused)"""
 
     def __post_init__(self):
+        from .._io import check_number
+
         if self.episodes < 1:
             raise ValueError("--episodes must be at least 1")
         if self.flush_every_steps < 1:
             raise ValueError("--flush-every-steps must be at least 1")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
         if self.eta is not None and self.eta < 0:
             raise ValueError("--eta must be non-negative")
+        check_number("--eta", self.eta, 0.0, 1e4)
 
 
 def run(config: Config) -> int:
@@ -43,9 +50,11 @@ def run(config: Config) -> int:
     from recorder.scenario import parse_theta_list
 
     from .._args import resolved
+    from .._io import check_output_folder
     from ..cli import CommandError
 
     scenario = load_scenario(config.scenario)
+    check_output_folder(config.out, "--out")
     try:
         import inference.learned  # noqa: F401  registers the drqn agent; its bank loads only if asked for
     except ImportError:
@@ -57,8 +66,12 @@ def run(config: Config) -> int:
         raise CommandError(str(e)) from None
     total = len(thetas) * config.episodes
     with tqdm(total=total, unit="episode", desc=f"record {scenario.name}/{agent.name}") as bar:
-        paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, resolved(config),
-                       flush_every_steps=config.flush_every_steps, progress=lambda done, steps: bar.update(done))
+        try:
+            paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, resolved(config),
+                           flush_every_steps=config.flush_every_steps, overwrite=config.overwrite,
+                           progress=lambda done, steps: bar.update(done))
+        except FileExistsError as e:
+            raise CommandError(str(e)) from None
     print(f"wrote {len(paths)} recordings of {scenario.name!r} ({agent.name}, θ {config.theta}, seed {config.seed}) "
           f"to {config.out}/")
     return 0

@@ -21,16 +21,31 @@ class Config:
     def __post_init__(self):
         if not self.results:
             raise ValueError("give at least one results parquet file or folder")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
 
 
 def run(config: Config) -> int:
+    import polars as pl
+
     from analysis.report import report_from_results
 
+    from .._io import check_output_folder
     from ..cli import CommandError
 
+    for source in config.results:
+        if source.is_file():
+            with open(source, "rb") as fh:
+                if fh.read(4) != b"PAR1":
+                    raise CommandError(f"{source}: not a parquet file (percept report reads the results of "
+                                       f"`percept infer` or `percept experiment`)")
+    check_output_folder(config.out, "--out")
     try:
         path = report_from_results(config.results, config.out)
     except FileNotFoundError as e:
         raise CommandError(str(e)) from None
+    except (pl.exceptions.PolarsError, OSError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CommandError(f"{', '.join(map(str, config.results))}: cannot read as results ({first})") from None
     print(f"wrote {path} and its figures")
     return 0

@@ -25,6 +25,10 @@ class Config:
     rrd: Path | None = None
     """also write the training curves (return, TD loss, predictor losses per θ) to this rerun .rrd file"""
 
+    def __post_init__(self):
+        if self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+
 
 def run(config: Config) -> int:
     import json
@@ -38,7 +42,12 @@ def run(config: Config) -> int:
 
     from ..cli import CommandError
 
+    from .._io import check_output_file, check_output_folder
+
     scenario = load_scenario(config.scenario)
+    check_output_folder(config.out, "--out")
+    if config.rrd is not None:
+        check_output_file(config.rrd, "--rrd")
     train_config = preset(config.preset, seed=config.seed)
     try:
         out = train(scenario, config.out, train_config, resume=config.resume)

@@ -19,6 +19,9 @@ class Config:
     connect: str | None = None
     """send to a running viewer instead, e.g. rerun+http://127.0.0.1:9876/proxy"""
 
+    strict: bool = False
+    """stop at the first unreadable recording (default: report it by name and go on)"""
+
     def __post_init__(self):
         if not self.recordings:
             raise ValueError("give at least one recording file or folder")
@@ -27,22 +30,34 @@ class Config:
 def run(config: Config) -> int:
     from tqdm import tqdm
 
-    from analysis.timeline import _log_episode_static, blueprint, open_stream
-    from recorder import find_recordings, read
+    import sys
 
+    from analysis.timeline import _log_episode_static, blueprint, close_stream, open_stream
+    from recorder import find_recordings
+
+    from .._io import check_output_file
     from ..cli import CommandError
+    from .infer import read_all
 
     paths = find_recordings(config.recordings)
     if not paths:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
-    episodes = [read(p) for p in tqdm(paths, desc="read", unit="file", disable=len(paths) < 10)]
-    names = _unique_names(paths)
+    if config.rrd is not None:
+        check_output_file(config.rrd, "--rrd", paths)
+    episodes = read_all(paths, config.strict, quiet=len(paths) < 10,
+                        on_skip=lambda p, message: print(f"percept view: {message}", file=sys.stderr))
+    if not episodes:
+        raise CommandError(f"none of the {len(paths)} recordings could be read")
+    names = _unique_names([ep.path for ep in episodes])
     spawn = config.rrd is None and config.connect is None
     rec = open_stream("percept_view", config.rrd, spawn, config.connect,
-                      default_blueprint=blueprint(names, with_posterior=False))
+                      default_blueprint=blueprint(names, with_posterior=False), atomic=True)
     for name, episode in zip(names, tqdm(episodes, desc="rerun", unit="recording", disable=len(paths) < 10)):
         _log_episode_static(rec, name, episode)
-    rec.flush()
+    if config.rrd is not None:
+        close_stream(rec, config.rrd)
+    else:
+        rec.flush()
     where = f"to {config.rrd} (open with: rerun {config.rrd})" if config.rrd else "to the viewer"
     print(f"logged {len(episodes)} recording(s) {where}")
     return 0
