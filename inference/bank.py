@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -135,6 +137,7 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
     for key in _REQUIRED:
         if key not in meta:
             raise BankError(f"{meta_path}: field {key!r} is missing")
+    _check_meta(meta, meta_path)
     if meta["format"] != BANK_FORMAT:
         raise BankError(f"{meta_path}: field 'format' is {meta['format']!r}, this percept reads {BANK_FORMAT}")
     if meta["scenario_sha256"] != scenario.sha256:
@@ -162,6 +165,7 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
     except (SafetensorError, OSError, ValueError) as e:
         raise BankError(f"{weights}: cannot read safetensors ({e})") from None
     drqn, predictor = build_models(arch)
+    check_tensors(tensors, weights, {"drqn.": drqn, "predictor.": predictor})
     for prefix, module in (("drqn.", drqn), ("predictor.", predictor)):
         state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
         expected = module.state_dict()
@@ -175,6 +179,56 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         module.eval()
         module.requires_grad_(False)
     return Bank(folder, meta, drqn, predictor)
+
+
+def _number(meta: dict, key: str, meta_path: Path, low: float, high: float) -> None:
+    value = meta[key]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+            or not low <= value <= high:
+        raise BankError(f"{meta_path}: field {key!r} is {value!r}, expected a finite number in [{low:g}, {high:g}]")
+
+
+def _check_meta(meta: dict, meta_path: Path) -> None:
+    """Every ``bank.json`` field has its type and range; a :class:`BankError` naming the field."""
+    kinds = {"format": int, "scenario_name": str, "scenario_sha256": str, "thetas": list, "likelihood": str,
+             "architecture": dict, "train_config": dict, "seed": int, "version": str, "metrics": dict,
+             "weights_sha256": str}
+    for key, kind in kinds.items():
+        if key in meta and (isinstance(meta[key], bool) or not isinstance(meta[key], kind)):
+            raise BankError(f"{meta_path}: field {key!r} is {str(meta[key])[:40]!r}, expected a {kind.__name__}")
+    _number(meta, "eta", meta_path, 0.0, 1e4)
+    _number(meta, "xi", meta_path, 0.0, 1e6)
+    if meta["seed"] < 0:
+        raise BankError(f"{meta_path}: field 'seed' is {meta['seed']}, expected a non-negative integer")
+    for key in ("scenario_sha256", "weights_sha256"):
+        if not re.fullmatch(r"[0-9a-f]{64}", meta[key]):
+            raise BankError(f"{meta_path}: field {key!r} is not a sha256 (64 lowercase hex digits)")
+    arch = meta["architecture"]
+    for key in _ARCH:
+        value = arch.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1 << 16:
+            raise BankError(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected an integer in [1, 65536]")
+
+
+def check_tensors(tensors: dict[str, torch.Tensor], weights: Path, modules: dict[str, torch.nn.Module]) -> None:
+    """Every tensor of a weights file belongs to one of ``modules`` (keyed by name prefix) with that
+    parameter's shape and dtype and only finite values, and every parameter is present; a
+    :class:`BankError` naming the file and the tensor."""
+    expected = {prefix + name: ref for prefix, module in modules.items() for name, ref in module.state_dict().items()}
+    for name, tensor in tensors.items():
+        ref = expected.get(name)
+        if ref is None:
+            raise BankError(f"{weights}: tensor {name!r} is not part of the model ({', '.join(modules)} ensembles)")
+        if tensor.dtype != ref.dtype:
+            raise BankError(f"{weights}: tensor {name!r} has dtype {tensor.dtype}, the model needs {ref.dtype}")
+        if tuple(tensor.shape) != tuple(ref.shape):
+            raise BankError(f"{weights}: tensor {name!r} has shape {tuple(tensor.shape)}, the architecture "
+                            f"needs {tuple(ref.shape)}")
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise BankError(f"{weights}: tensor {name!r} holds non-finite values (NaN or inf)")
+    missing = [name for name in expected if name not in tensors]
+    if missing:
+        raise BankError(f"{weights}: tensor {missing[0]!r} is missing")
 
 
 def read_torch_checkpoint(path: Path) -> dict:

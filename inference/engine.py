@@ -98,6 +98,22 @@ def observation_indices(episode: Episode, scenario: Scenario | None = None) -> n
     return idx
 
 
+def check_observations(episode: Episode, scenario: Scenario | None = None) -> np.ndarray:
+    """:func:`observation_indices`, and a :class:`RecordingError` naming the file and the step for an
+    observation more than 3 cells (Manhattan) from the one before: a reading is at most one cell off
+    the true cell and a move at most one cell, so no configuration explains such a jump. What
+    ``percept inspect`` checks, and ``percept infer`` before it replays anything."""
+    idx = observation_indices(episode, scenario)
+    rc = episode.observations
+    jump = np.abs(np.diff(rc, axis=0)).sum(axis=1)  # [T]
+    if (jump > 3).any():
+        k = int(np.flatnonzero(jump > 3)[0]) + 1
+        raise RecordingError(f"{episode.path}: {topics.OBSERVATION} at step {k}: ({rc[k, 0]}, {rc[k, 1]}) is "
+                             f"{jump[k - 1]} cells from the one before ({rc[k - 1, 0]}, {rc[k - 1, 1]}); a reading "
+                             f"and a move can shift it by at most 3")
+    return idx
+
+
 @dataclass(frozen=True)
 class Trace:
     """The posterior of one recording at every step 0..T.

@@ -22,7 +22,7 @@ from torch import nn
 from recorder import Scenario
 from recorder._version import __version__
 
-from .bank import BankError, shipped_bank
+from .bank import BankError, check_tensors, shipped_bank
 from .methods import register_method
 
 WEIGHTS_FILE = "supervised.safetensors"
@@ -170,11 +170,15 @@ def load_supervised(folder: Path | str | None, scenario: Scenario) -> Classifier
                         f"{scenario.name!r} is {scenario.sha256[:12]}…: trained for another scenario")
     if not weights.is_file() or _sha256(weights) != meta.get("weights_sha256"):
         raise BankError(f"{weights}: missing, or its sha256 differs from field 'weights_sha256' of {meta_path}")
+    if any(isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 1 << 16 for v in (config.hidden, config.embed)):
+        raise BankError(f"{meta_path}: field 'config' needs integers 'hidden' and 'embed' in [1, 65536]")
     model = Classifier(scenario.world.n_free, scenario.n_theta, config.hidden, config.embed)
     try:
-        model.load_state_dict(load_file(str(weights)), strict=True)
+        tensors = load_file(str(weights))
     except (RuntimeError, OSError, ValueError) as e:
         raise BankError(f"{weights}: does not hold the classifier's tensors ({e})") from None
+    check_tensors(tensors, weights, {"": model})
+    model.load_state_dict(tensors, strict=True)
     model.eval()
     model.requires_grad_(False)
     return model

@@ -126,17 +126,20 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
 
 
 def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None):
-    """Read ``paths``; an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
+    """Read ``paths`` and check their observations (:func:`inference.engine.check_observations`);
+    an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
     when ``strict``, else it is passed to ``on_skip(path, message)`` and left out. A damaged file read
     up to its damage is kept and also reported. Returns the episodes read."""
     from tqdm import tqdm
 
+    from inference.engine import check_observations
     from recorder import RecordingError, read
 
     episodes = []
     for p in tqdm(paths, desc="read", unit="file", disable=quiet):
         try:
             ep = read(p)
+            check_observations(ep)
         except RecordingError as e:
             if strict:
                 raise

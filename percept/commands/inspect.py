@@ -13,6 +13,10 @@ class Config:
     file: list[Path] = field(default_factory=list, metadata={"positional": True})
     """recording(s) to describe"""
 
+    def __post_init__(self):
+        if not self.file:
+            raise ValueError("give at least one recording file")
+
 
 def describe(episode) -> str:
     """A human-readable summary of an :class:`~recorder.Episode`."""
@@ -21,6 +25,8 @@ def describe(episode) -> str:
     m = episode.metadata
     s = episode.scenario
     end = episode.end_reason or "none (file cut off: recovered up to its last complete chunk)"
+    if episode.damage is not None:
+        end = f"none (file damaged: {episode.damage}; read up to step {episode.n_steps})"
     lines = [
         f"{episode.path}",
         f"  scenario     {s.name}  sha256 {s.sha256[:16]}…  {s.shape[0]}x{s.shape[1]} grid, "
@@ -46,8 +52,13 @@ def describe(episode) -> str:
 
 
 def run(config: Config) -> int:
+    """Describe each file; an unreadable file, or observations that ``infer`` would refuse (off the
+    grid, inside a wall, a jump no move explains), are an error naming the file and the step (as ``infer`` reports them)."""
+    from inference.engine import check_observations
     from recorder import read
 
     for path in config.file:
-        print(describe(read(path)))
+        episode = read(path)
+        check_observations(episode)
+        print(describe(episode))
     return 0
