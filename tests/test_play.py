@@ -124,7 +124,7 @@ def test_closed_terminal_sighup_finishes_the_file(tmp_path, how):
         child.kill(signal.SIGHUP)
         assert finish(child) == 129
     else:
-        os.close(child.child_fd)  # the pty master goes away: the kernel hangs up the session
+        child.ptyproc.fileobj.close()  # the pty master goes away (closed through its file object, so GC never closes a reused fd)
         deadline = time.monotonic() + 10
         while child.isalive() and time.monotonic() < deadline:
             time.sleep(0.02)
