@@ -368,8 +368,8 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
                    f"its {topics.SCENARIO_ATTACHMENT} attachment" if scenario_text is None and scenario is None else
                    f"its first {topics.OBSERVATION}" if not messages.get(topics.OBSERVATION) else None)
         if missing is not None:
-            what = "file is cut off" if stop.cut else "file is corrupt"
-            raise RecordingError(f"{path}: {what} at byte {stop.offset} ({stop.why}), before {missing}")
+            what = f"file is cut off at byte {stop.offset}" if stop.cut else f"file is corrupt: {stop.why}"
+            raise RecordingError(f"{path}: {what}, before {missing}")
     damage = None if stop is None or stop.cut else stop.why
     return _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered=not complete,
                           damage=damage)
@@ -473,7 +473,7 @@ def find_recordings(paths: list[str | Path]) -> list[Path]:
     found: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            found.extend(sorted(p.rglob("*.mcap")))
+            found.extend(sorted(f for f in p.rglob("*.mcap") if f.is_file()))
         elif p.is_file():
             found.append(p)
         else:

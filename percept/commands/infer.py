@@ -166,9 +166,16 @@ def infer(config: Config, quiet: bool = False, on_skip=None):
     paths = find_recordings(config.recordings)
     if not paths:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
-    episodes = read_all(paths, config.strict, quiet, on_skip)
+    first: list[str] = []
+
+    def note(path, message):
+        first.append(message.removeprefix("skipped "))
+        if on_skip is not None:
+            on_skip(path, message)
+
+    episodes = read_all(paths, config.strict, quiet, note)
     if not episodes:
-        raise CommandError(f"none of the {len(paths)} recordings could be read")
+        raise CommandError(f"none of the {len(paths)} recordings could be read; {first[0]}")
     options = {"bank": config.bank, "seed": config.seed}
     if config.likelihood is not None:
         options["likelihood"] = config.likelihood
@@ -197,7 +204,7 @@ def run(config: Config) -> int:
     def on_skip(path, message):
         if message.startswith("skipped"):
             skipped.append(str(path))
-        print(f"percept infer: {message}", file=sys.stderr)
+        print(f"percept infer: warning: {message}", file=sys.stderr)
 
     frame, traces = infer(config, on_skip=on_skip)
     write_results(frame, config.out)

@@ -44,10 +44,15 @@ def run(config: Config) -> int:
         raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.recordings))}")
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd", paths)
-    episodes = read_all(paths, config.strict, quiet=len(paths) < 10,
-                        on_skip=lambda p, message: print(f"percept view: {message}", file=sys.stderr))
+    skipped: list[str] = []
+
+    def on_skip(path, message):
+        skipped.append(message.removeprefix("skipped "))
+        print(f"percept view: warning: {message}", file=sys.stderr)
+
+    episodes = read_all(paths, config.strict, quiet=len(paths) < 10, on_skip=on_skip)
     if not episodes:
-        raise CommandError(f"none of the {len(paths)} recordings could be read")
+        raise CommandError(f"none of the {len(paths)} recordings could be read; {skipped[0]}")
     names = _unique_names([ep.path for ep in episodes])
     spawn = config.rrd is None and config.connect is None
     rec = open_stream("percept_view", config.rrd, spawn, config.connect,
