@@ -81,6 +81,26 @@ def parse_prior(spec: str | None, n_theta: int | None):
     return prior
 
 
+def _check_replay_size(episodes, block_size: int = 32) -> None:
+    """Refuse, before allocating, a replay whose traces ([T+1, Θ] posterior and [T+1, Θ, 4] action
+    probabilities per recording, kept for every recording) and working arrays (a block of the longest
+    recordings) would not fit the scenario memory limit."""
+    from recorder.scenario import MODEL_BYTES_LIMIT
+
+    from ..cli import CommandError
+
+    if not episodes:
+        return
+    rows = sum((ep.n_steps + 1) * ep.scenario.n_theta for ep in episodes)
+    longest = max(episodes, key=lambda ep: (ep.n_steps + 1) * ep.scenario.n_theta)
+    block = block_size * (longest.n_steps + 1) * longest.scenario.n_theta
+    needed = 8 * 6 * (rows + block)
+    if needed > MODEL_BYTES_LIMIT:
+        raise CommandError(f"replaying {len(episodes)} recordings ({rows // longest.scenario.n_theta} steps; the "
+                           f"longest, {longest.path}, has {longest.n_steps}) needs about {needed / 2**30:.1f} GiB, over "
+                           f"the limit of {MODEL_BYTES_LIMIT / 2**30:.0f} GiB: infer fewer or shorter recordings at once")
+
+
 def infer_episodes(episodes, method: str, eta: float | None = None, use_actions: bool = False,
                    prior: str | None = None, batch_size: int = 512, quiet: bool = False, **method_options):
     """Replay read episodes through ``method``, grouped by scenario and η (``eta`` overrides each
@@ -105,6 +125,7 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
                                f"infer them separately")
         ep_eta = eta if eta is not None else (ep.metadata_float("eta") or ep.scenario.eta)
         groups.setdefault((ep.scenario.sha256, ep_eta), []).append(ep)
+    _check_replay_size(episodes)
     frames, traces = [], []
     with tqdm(total=sum(ep.n_steps + 1 for ep in episodes), desc=f"infer {method}", unit="step",
               disable=quiet) as bar:
