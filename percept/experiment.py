@@ -43,7 +43,7 @@ def _record(scenario, agent_name: str, eta: float | None, thetas, episodes: int,
     from recorder import make_agent, read, record
 
     agent = make_agent(agent_name, scenario, eta)
-    return [read(p) for p in record(scenario, agent, list(thetas), episodes, seed, out, config)]
+    return [read(p) for p in record(scenario, agent, list(thetas), episodes, seed, out, config, overwrite=True)]
 
 
 def run_paper(exp: PaperExperiment, progress=print) -> Path:

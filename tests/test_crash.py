@@ -76,6 +76,12 @@ def _check_folder(out: Path, sig: int, tmp: Path) -> int:
             assert ep.end_reason in (None, topics.TERMINATED, topics.TRUNCATED)
         else:
             assert ep.end_reason in (topics.INTERRUPTED, topics.TERMINATED, topics.TRUNCATED) and not ep.recovered
+    # the episodes run in lockstep: the unfinished ones were cut at the same step, to within one flush
+    # (SIGKILL: the steps after each file's last flush are lost) or exactly (the others land between steps)
+    open_lengths = [ep.n_steps for ep in eps if ep.end_reason in (None, topics.INTERRUPTED)]
+    if open_lengths:
+        spread = max(open_lengths) - min(open_lengths)
+        assert spread <= (FLUSH if sig == signal.SIGKILL else 0), open_lengths
     assert main(["infer", str(out), "--out", str(tmp / "results.parquet"), "--strict"]) == 0
     return len(files)
 
