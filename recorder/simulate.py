@@ -107,6 +107,20 @@ def recording_name(scenario: Scenario, agent: str, theta: int, episode: int, see
     return f"{scenario.name}_{agent}_theta{theta:0{len(str(scenario.n_theta - 1))}d}_ep{episode:03d}_seed{seed}.mcap"
 
 
+def recording_paths(scenario: Scenario, agent: str, thetas: list[int], episodes_per_theta: int, seed: int, out: Path,
+                    overwrite: bool = False) -> list[Path]:
+    """The files :func:`record` writes, θ-major; a :class:`FileExistsError` naming the first that
+    exists (and how many more) unless ``overwrite``."""
+    targets = [Path(out) / recording_name(scenario, agent, t, e, seed) for t in thetas for e in range(episodes_per_theta)]
+    if not overwrite:
+        existing = [p for p in targets if p.exists()]
+        if existing:
+            more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
+            raise FileExistsError(f"{existing[0]}: already exists{more}; pass --overwrite to replace, or choose "
+                                  f"another --out")
+    return targets
+
+
 def record(
     scenario: Scenario,
     agent: Agent,
@@ -131,13 +145,7 @@ def record(
     ``overwrite``. The batch shrinks so that its pre-drawn uniforms fit ``ROLLOUT_BYTES_LIMIT``."""
     out = Path(out)
     pairs = [(t, e) for t in thetas for e in range(episodes_per_theta)]
-    targets = [out / recording_name(scenario, agent.name, t, e, seed) for t, e in pairs]
-    if not overwrite:
-        existing = [p for p in targets if p.exists()]
-        if existing:
-            more = f" (and {len(existing) - 1} more)" if len(existing) > 1 else ""
-            raise FileExistsError(f"{existing[0]}: already exists{more}; pass --overwrite to replace, or choose "
-                                  f"another --out")
+    targets = recording_paths(scenario, agent.name, thetas, episodes_per_theta, seed, out, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     batch_size = max(1, min(batch_size, ROLLOUT_BYTES_LIMIT // ((scenario.horizon + 1) * 3 * 8)))
     world = scenario.world

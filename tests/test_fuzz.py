@@ -467,6 +467,8 @@ def test_malformed_banks(capsys, monkeypatch, box, tiny_bank, tmp_path_factory, 
 def _flag_cases(box: Sandbox, good: Path) -> list[tuple[list, tuple[str, ...]]]:
     rec = box.root / "rec.mcap"
     rec.write_bytes(good.read_bytes())
+    rec_bin = box.root / "rec.bin"  # a recording under any name is read when named on the command line
+    rec_bin.write_bytes(good.read_bytes())
     notes = box.root / "notes.parquet"
     notes.write_text("not parquet")
     prior = box.root / "prior.json"
@@ -489,7 +491,9 @@ def _flag_cases(box: Sandbox, good: Path) -> list[tuple[list, tuple[str, ...]]]:
         (["infer", rec, "--prior", "abc", "--out", o / "r.parquet"], ("--prior",)),
         (["infer", rec, "--prior", prior, "--out", o / "r.parquet"], ("--prior", prior)),
         (["infer", rec, "--prior", "1,1", "--out", o / "r.parquet"], ("--prior", "6 configurations")),
-        (["infer", rec, "--out", rec], ("--out", rec, "one of the inputs")),
+        (["infer", rec, "--out", rec], ("--out", rec, "read as a recording")),
+        (["infer", rec_bin, "--out", rec_bin], ("--out", rec_bin, "one of the inputs")),
+        (["infer", rec, "--out", box.root / "r.parquet", "--rrd", box.root / "r.parquet"], ("--rrd", "one of the inputs")),
         (["infer", rec, "--out", "/proc/percept-x/r.parquet"], ("--out", "/proc/percept-x")),
         (["infer", rec, "--out", o / "r.parquet", "--rrd", "/proc/percept-x.rrd"], ("--rrd", "/proc/percept-x.rrd")),
         (["infer", rec, "--out", o / "r.parquet", "--rrd", rec], ("--rrd", "one of the inputs")),

@@ -22,8 +22,8 @@ class Config:
     """episodes per configuration"""
 
     def __post_init__(self):
-        if self.episodes < 1:
-            raise ValueError("--episodes must be at least 1")
+        if not 1 <= self.episodes <= 100_000:
+            raise ValueError(f"--episodes must be 1..100000 per configuration, got {self.episodes}")
         if self.seed < 0:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
 

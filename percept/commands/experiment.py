@@ -35,8 +35,8 @@ class Config:
             raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
         if self.agent not in ("planner", "drqn"):
             raise ValueError("--agent must be planner or drqn")
-        if self.episodes is not None and self.episodes < 1:
-            raise ValueError("--episodes must be at least 1")
+        if self.episodes is not None and not 1 <= self.episodes <= 100_000:
+            raise ValueError(f"--episodes must be 1..100000 per configuration, got {self.episodes}")
 
 
 def run(config: Config) -> int:

@@ -215,8 +215,12 @@ def run(config: Config) -> int:
     from recorder import find_recordings
 
     from .._io import check_output_file
+    from ..cli import CommandError
 
     inputs = find_recordings(config.recordings)
+    if config.out.suffix == ".mcap":
+        raise CommandError(f"--out {config.out}: a results file named .mcap would be read as a recording; "
+                           f"name it .parquet")
     check_output_file(config.out, "--out", inputs)
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd", [*inputs, config.out])

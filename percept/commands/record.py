@@ -32,8 +32,8 @@ class Config:
     def __post_init__(self):
         from .._io import check_number
 
-        if self.episodes < 1:
-            raise ValueError("--episodes must be at least 1")
+        if not 1 <= self.episodes <= 100_000:
+            raise ValueError(f"--episodes must be 1..100000 per configuration, got {self.episodes}")
         if self.flush_every_steps < 1:
             raise ValueError("--flush-every-steps must be at least 1")
         if self.seed < 0:
@@ -48,6 +48,7 @@ def run(config: Config) -> int:
 
     from recorder import load_scenario, make_agent, record
     from recorder.scenario import parse_theta_list
+    from recorder.simulate import recording_paths
 
     from .._args import resolved
     from .._io import check_output_folder
@@ -63,6 +64,10 @@ def run(config: Config) -> int:
         thetas = parse_theta_list(config.theta, scenario)
         agent = make_agent(config.agent, scenario, config.eta)
     except ValueError as e:
+        raise CommandError(str(e)) from None
+    try:
+        recording_paths(scenario, agent.name, thetas, config.episodes, config.seed, config.out, config.overwrite)
+    except FileExistsError as e:
         raise CommandError(str(e)) from None
     total = len(thetas) * config.episodes
     with tqdm(total=total, unit="episode", desc=f"record {scenario.name}/{agent.name}") as bar:
