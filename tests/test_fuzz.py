@@ -179,7 +179,8 @@ def test_scenario_edits(capsys, monkeypatch, tmp_path_factory, prefix, junk):
 
 
 def test_too_large_scenario_and_horizon_are_refused_quickly(capsys, monkeypatch, box):
-    """19,683 configurations, or a horizon of 10^11: refused with the estimate or limit, in well under a second."""
+    """19,683 configurations, a horizon of 10^11, or training replay of 10^6-step episodes: refused with
+    the estimate or the limit, in well under a second."""
     grid = "#S123456789H#"
     big = f'name = "big"\ngrid = """\n{grid}\n"""\n' + "".join(
         f'[cells.{i}]\noptions = ["empty", "wall", "injury"]\n' for i in range(1, 10))
@@ -189,6 +190,8 @@ def test_too_large_scenario_and_horizon_are_refused_quickly(capsys, monkeypatch,
     assert time.perf_counter() - t < 2, line
     (box.root / "long.toml").write_text(TINY.replace("horizon = 12", "horizon = 100000000000"))
     refused(capsys, monkeypatch, box, ["record", "--scenario", box.root / "long.toml", "--out", box.out], "episode.horizon")
+    (box.root / "train.toml").write_text(TINY.replace("horizon = 12", "horizon = 1000000"))
+    refused(capsys, monkeypatch, box, ["train", "--scenario", box.root / "train.toml", "--out", box.out], "GiB", "limit")
 
 
 # --- recordings --------------------------------------------------------------------------------

@@ -49,6 +49,7 @@ def run(config: Config) -> int:
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd")
     train_config = preset(config.preset, seed=config.seed)
+    _check_memory(scenario, train_config, CommandError)
     try:
         out = train(scenario, config.out, train_config, resume=config.resume)
     except BankError as e:
@@ -67,3 +68,19 @@ def run(config: Config) -> int:
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
     return 0
+
+
+def _check_memory(scenario, train_config, error) -> None:
+    """Refuse, before anything is allocated, a training run whose replay ([Θ, capacity, T+1] int16
+    observations, int8 actions, float32 rewards) and predictor data ([Θ · episodes, T+1] int64
+    observations and actions, float32 rewards) would not fit the scenario memory limit."""
+    from recorder.scenario import MODEL_BYTES_LIMIT
+
+    steps = scenario.horizon + 1
+    replay = scenario.n_theta * train_config.replay_episodes * steps * (2 + 1 + 4)
+    predictor = scenario.n_theta * max(train_config.predictor_episodes, train_config.eval_episodes) * steps * (8 + 8 + 4)
+    needed = replay + predictor
+    if needed > MODEL_BYTES_LIMIT:
+        raise error(f"--preset {train_config.preset}: training {scenario.n_theta} configurations of {scenario.name!r} "
+                    f"with horizon {scenario.horizon} needs about {needed / 2**30:.1f} GiB for its replay and "
+                    f"trajectories, over the limit of {MODEL_BYTES_LIMIT / 2**30:.0f} GiB: shorten episode.horizon")
