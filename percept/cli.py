@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)
         return 2
     except ValueError as e:
-        if type(e).__name__ != "BankError":
+        bank = sys.modules.get("inference.bank")  # loaded only by the commands that read banks
+        if bank is None or not isinstance(e, bank.BankError):
             raise
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)
         return 2

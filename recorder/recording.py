@@ -2,8 +2,10 @@
 
 :class:`RecordingWriter` writes the session metadata and the scenario file first, then one step at a
 time, flushing a chunk every ``flush_every_steps`` steps so a killed process loses at most that many
-steps. :func:`read` returns a typed :class:`Episode`, recovering what it can from a file that was cut
-off (no footer) and failing with a :class:`RecordingError` that names the file and the field.
+steps; a file takes its final name only once z_0 is flushed into it. :func:`read` returns a typed
+:class:`Episode`: it checks every chunk's CRC, recovers what it can from a file that was cut off (no
+footer) or holds a corrupt chunk (the steps before it, the damage named with its byte offset), and
+fails with a :class:`RecordingError` that names the file and the field.
 """
 
 from __future__ import annotations

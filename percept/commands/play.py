@@ -127,6 +127,11 @@ def run(config: Config) -> int:
         raise CommandError(f"--theta {theta}: scenario {scenario.name!r} has configurations 0..{scenario.n_theta - 1}")
     if not (sys.stdin.isatty() and sys.stdout.isatty()):
         raise CommandError("play needs an interactive terminal (stdin and stdout must be a terminal)")
+    from .._io import check_output_file, check_output_folder
+
+    check_output_folder(config.out, "--out")
+    if config.rrd is not None:
+        check_output_file(config.rrd, "--rrd")
 
     listener = rec = None
     if config.live is not None:
