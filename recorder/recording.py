@@ -11,6 +11,7 @@ fails with a :class:`RecordingError` that names the file and the field.
 from __future__ import annotations
 
 import io
+import re
 import struct
 import time
 import warnings
@@ -81,7 +82,9 @@ class RecordingWriter:
         missing = [k for k in topics.REQUIRED_METADATA if k not in meta]
         if missing:
             raise ValueError(f"recording metadata lacks {', '.join(missing)}")
-        self._writer.add_metadata(topics.SESSION_METADATA, {k: _to_str(v) for k, v in meta.items()})
+        session = {k: _to_str(v) for k, v in meta.items() if k != topics.SESSION_CRC}
+        # the CRC first: a corrupt length that cuts the map short drops other entries, never the CRC
+        self._writer.add_metadata(topics.SESSION_METADATA, {topics.SESSION_CRC: session_crc(session), **session})
         self._writer.add_attachment(self._start_ns, self._start_ns, topics.SCENARIO_ATTACHMENT,
                                     "application/toml", scenario.source.encode())
         if theta is not None:
@@ -147,6 +150,12 @@ class RecordingWriter:
             self.close(topics.INTERRUPTED)
 
 
+def session_crc(session: dict[str, str]) -> str:
+    """CRC-32 of the ``percept.session`` entries (all but the CRC itself) as sorted-key JSON, in hex."""
+    body = {k: v for k, v in session.items() if k != topics.SESSION_CRC}
+    return f"{zlib.crc32(orjson.dumps(body, option=orjson.OPT_SORT_KEYS)):08x}"
+
+
 def _to_str(value: Any) -> str:
     if isinstance(value, str):
         return value
@@ -209,6 +218,7 @@ class Episode:
 
 
 _MAGIC = b"\x89MCAP0\r\n"
+_METADATA_KEY = re.compile(r"[a-z0-9_.-]{1,64}")
 _PARSE_ERRORS = (McapError, struct.error, EOFError, ValueError, UnicodeDecodeError, IndexError, KeyError,
                  OverflowError, MemoryError)
 _FOOTER_TAIL = 9 + 20 + len(_MAGIC)  # footer record (opcode, length, 20-byte body) and the closing magic
@@ -380,6 +390,13 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
 def _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered, damage=None) -> Episode:
     if metadata is None:
         raise RecordingError(f"{path}: no {topics.SESSION_METADATA} metadata record: not a percept recording")
+    bad_key = next((k for k in metadata if not _METADATA_KEY.fullmatch(k)), None)
+    if bad_key is not None:
+        raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} has key {bad_key[:40]!r}, not a lowercase "
+                             f"name: the metadata record is corrupt")
+    if topics.SESSION_CRC in metadata and metadata[topics.SESSION_CRC] != session_crc(metadata):
+        raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} fails its {topics.SESSION_CRC} check: the "
+                             f"metadata record is corrupt")
     if scenario is None:
         if scenario_text is None:
             raise RecordingError(f"{path}: no {topics.SCENARIO_ATTACHMENT} attachment and no scenario given")

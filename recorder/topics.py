@@ -51,5 +51,9 @@ SCHEMAS = {
     ),
 }
 
+# CRC-32 (8 lowercase hex digits) of the other percept.session entries as sorted-key JSON: MCAP gives
+# metadata records no CRC of their own; readers check it where present
+SESSION_CRC = "session_crc32"
+
 # metadata keys every recording carries in its percept.session record
 REQUIRED_METADATA = ("scenario", "scenario_sha256", "agent", "eta", "seed", "horizon", "created_at", "percept_version")

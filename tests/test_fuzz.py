@@ -359,6 +359,7 @@ def test_bit_flips_are_detected_or_harmless(capsys, monkeypatch, tmp_path_factor
             ep = read(path)  # accepted: the original steps, or (inspect) a prefix with the damage shown
             if ep.damage is None:
                 assert np.array_equal(ep.observations, original.observations)
+                assert ep.metadata == original.metadata
             else:
                 assert args[0] == "inspect" and "file damaged" in captured.out and "byte" in ep.damage
                 assert np.array_equal(ep.observations, original.observations[: len(ep.observations)])

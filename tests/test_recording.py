@@ -155,3 +155,23 @@ def test_record_and_inspect_commands(tmp_path, capsys):
     assert "/observation" in text and "terminated" in text
     assert main(["record", "--theta", "99", "--out", str(out)]) == 2
     assert "configurations 0..31" in capsys.readouterr().err
+
+
+def test_corrupt_metadata_and_chunks_are_reported(tmp_path, rescue_recordings):
+    """A changed metadata value fails the session CRC; a flipped byte in a chunk is reported with its
+    byte offset and the episode is read up to the chunks before it."""
+    data = rescue_recordings[3].read_bytes()
+    i = data.index(b"seed\x03\x00\x00\x00123")
+    edited = tmp_path / "seed.mcap"
+    edited.write_bytes(data[:i] + b"seed\x03\x00\x00\x00124" + data[i + 11:])
+    with pytest.raises(RecordingError, match=r"seed\.mcap: metadata percept\.session fails its session_crc32 check"):
+        read(edited)
+    full = read(rescue_recordings[3])
+    frames = [j for j in range(len(data)) if data.startswith(b"\x28\xb5\x2f\xfd", j)]  # zstd frames: chunks
+    flipped = bytearray(data)
+    flipped[frames[3] + 12] ^= 0x10
+    (tmp_path / "flip.mcap").write_bytes(bytes(flipped))
+    ep = read(tmp_path / "flip.mcap")
+    assert ep.damage is not None and "chunk at byte" in ep.damage and ep.recovered
+    assert 0 < len(ep.observations) < len(full.observations)
+    assert np.array_equal(ep.observations, full.observations[: len(ep.observations)])
