@@ -47,7 +47,8 @@ def write_curves_rrd(bank: Path, rrd: Path) -> Path:
 
     from .timeline import close_stream, open_stream
 
-    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint(), atomic=True)
+    rec = open_stream("percept_train", rrd, default_blueprint=curves_blueprint(), name=f"train · {Path(bank)}",
+                      properties={"bank": bank}, atomic=True)
     log_curves(rec, pl.read_parquet(Path(bank) / CURVES_FILE))
     close_stream(rec, rrd)
     return Path(rrd)

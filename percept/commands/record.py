@@ -28,6 +28,8 @@ class Config:
     """flush a chunk to disk every N steps: a killed recorder loses at most the last N steps"""
     overwrite: bool = False
     """replace existing recordings of the same name in --out (otherwise they are refused)"""
+    foxglove: bool = True
+    """also write Foxglove scene channels (maze, observed and true positions, trail) for Foxglove's 3D panel"""
 
     def __post_init__(self):
         from .._io import check_number
@@ -74,6 +76,7 @@ def run(config: Config) -> int:
         try:
             paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, resolved(config),
                            flush_every_steps=config.flush_every_steps, overwrite=config.overwrite,
+                           foxglove=config.foxglove,
                            progress=lambda done, steps: bar.update(done))
         except FileExistsError as e:
             raise CommandError(str(e)) from None

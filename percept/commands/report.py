@@ -28,7 +28,8 @@ class Config:
 def run(config: Config) -> int:
     import polars as pl
 
-    from analysis.report import report_from_results
+    from analysis.report import markdown_table, report_from_results
+    from analysis.results import provenance_table
 
     from .._io import check_output_folder
     from ..cli import CommandError
@@ -47,5 +48,7 @@ def run(config: Config) -> int:
     except (pl.exceptions.PolarsError, OSError) as e:
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise CommandError(f"{', '.join(map(str, config.results))}: cannot read as results ({first})") from None
+    print("provenance of the results read:")
+    print(markdown_table(provenance_table(config.results)))
     print(f"wrote {path} and its figures")
     return 0

@@ -28,11 +28,11 @@ class Config:
 
 
 def run(config: Config) -> int:
-    from tqdm import tqdm
-
     import sys
 
-    from analysis.timeline import _log_episode_static, blueprint, close_stream, open_stream
+    from tqdm import tqdm
+
+    from analysis.timeline import _log_episode_static, blueprint, close_stream, describe_sources, open_stream
     from recorder import find_recordings
 
     from .._io import check_output_file
@@ -55,8 +55,12 @@ def run(config: Config) -> int:
         raise CommandError(f"none of the {len(paths)} recordings could be read; {skipped[0]}")
     names = _unique_names([ep.path for ep in episodes])
     spawn = config.rrd is None and config.connect is None
+    scenarios = ", ".join(dict.fromkeys(e.scenario.name for e in episodes))
+    replayed = describe_sources(config.recordings, len(episodes))
     rec = open_stream("percept_view", config.rrd, spawn, config.connect,
-                      default_blueprint=blueprint(names, with_posterior=False), atomic=True)
+                      default_blueprint=blueprint(names, with_posterior=False),
+                      name=f"view · {scenarios} · {replayed}", properties={"scenario": scenarios, "replayed": replayed},
+                      atomic=True)
     for name, episode in zip(names, tqdm(episodes, desc="rerun", unit="recording", disable=len(paths) < 10)):
         _log_episode_static(rec, name, episode)
     if config.rrd is not None:
