@@ -181,10 +181,17 @@ def fill_to_horizon(frame: pl.DataFrame | pl.LazyFrame, horizon: int) -> pl.Data
 def write_results(frame: pl.DataFrame, path: str | Path, config: dict | None = None) -> Path:
     """Write the results table to parquet (zstd), ``method`` and ``agent`` as categoricals, with its
     provenance (:func:`provenance_metadata`, ``config`` the resolved command config) as key-value
-    metadata."""
+    metadata; under a temporary name renamed when complete, so a failure never leaves a half-written file."""
+    import os
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with_categoricals(frame).write_parquet(path, compression="zstd", metadata=provenance_metadata(frame, config))
+    part = path.with_name(f".{path.name}.part")
+    try:
+        with_categoricals(frame).write_parquet(part, compression="zstd", metadata=provenance_metadata(frame, config))
+        os.replace(part, path)
+    finally:
+        part.unlink(missing_ok=True)
     return path
 
 

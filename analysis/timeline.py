@@ -180,6 +180,10 @@ def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int =
     return rrb.Blueprint(rrb.Tabs(*tabs), rrb.TimePanel(state="expanded"), collapse_panels=False)
 
 
+def _part(rrd: Path) -> Path:
+    return Path(rrd).with_name(f".{Path(rrd).name}.part")
+
+
 def describe_sources(sources: Sequence, n_recordings: int, limit: int = 3) -> str:
     """What was replayed, for a recording name: the first ``limit`` sources and the count of recordings."""
     shown = [str(s) for s in list(sources)[:limit]] + (["…"] if len(sources) > limit else [])
@@ -188,12 +192,13 @@ def describe_sources(sources: Sequence, n_recordings: int, limit: int = 3) -> st
 
 def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
                 default_blueprint=None, strict: bool | None = None, name: str | None = None,
-                properties: dict | None = None):
+                properties: dict | None = None, atomic: bool = False):
     """A rerun recording stream sinking where the user asked: an ``.rrd`` file, a spawned viewer,
     and/or a viewer at ``connect``. ``strict`` sets rerun's strict mode (None leaves it as it is).
     ``name`` becomes the recording's name in the viewer; the recording's ``percept`` property holds
-    percept's version, the command line and ``properties`` (stringified; None values left out). Returns None when no sink
-    was asked for."""
+    percept's version, the command line and ``properties`` (stringified; None values left out). With
+    ``atomic`` the file is written under a temporary name that :func:`close_stream` renames, so a
+    failure never leaves a half-written ``.rrd``. Returns None when no sink was asked for."""
     if rrd is None and not spawn and connect is None:
         return None
     import rerun as rr
@@ -205,7 +210,7 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
     sinks = []
     if rrd is not None:
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(rrd)))
+        sinks.append(rr.FileSink(str(_part(rrd) if atomic else rrd)))
     if connect is not None:
         sinks.append(rr.GrpcSink(connect))
     if spawn:
@@ -216,6 +221,16 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
         rec.send_recording_name(name)
     rec.send_property(PROPERTIES, rr.AnyValues(**recording_properties(properties)))
     return rec
+
+
+def close_stream(rec, rrd: Path | None) -> None:
+    """Flush and disconnect ``rec`` (writing the .rrd footer), then give an atomic .rrd its name."""
+    import os
+
+    rec.flush()
+    rec.disconnect()
+    if rrd is not None and _part(rrd).exists():
+        os.replace(_part(rrd), rrd)
 
 
 def recording_properties(extra: dict | None = None) -> dict[str, str]:
