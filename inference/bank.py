@@ -177,16 +177,8 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         raise BankError(f"{weights}: cannot read safetensors ({e})") from None
     drqn, predictor, blind = build_models(arch)
     check_tensors(tensors, weights, dict(_members(drqn, predictor, blind)))
-    for prefix, module in _members(drqn, predictor, blind):
-        state = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-        expected = module.state_dict()
-        for name, ref in expected.items():
-            if name not in state:
-                raise BankError(f"{weights}: tensor {prefix + name!r} is missing")
-            if state[name].shape != ref.shape:
-                raise BankError(f"{weights}: tensor {prefix + name!r} has shape {tuple(state[name].shape)}, the "
-                                f"architecture in {meta_path} needs {tuple(ref.shape)}")
-        module.load_state_dict(state, strict=True)
+    for prefix, module in _members(drqn, predictor, blind):  # names, shapes, dtypes, values checked above
+        module.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
         module.eval()
         module.requires_grad_(False)
     return Bank(folder, meta, drqn, predictor, blind)

@@ -73,12 +73,13 @@ def run(config: Config) -> int:
 def _check_memory(scenario, train_config, error) -> None:
     """Refuse, before anything is allocated, a training run whose replay ([Θ, capacity, T+1] int16
     observations, int8 actions, float32 rewards) and predictor data ([Θ · episodes, T+1] int64
-    observations and actions, float32 rewards) would not fit the scenario memory limit."""
+    observations and actions, float32 rewards, for the larger of the two predictors) would not fit the scenario memory limit."""
     from recorder.scenario import MODEL_BYTES_LIMIT
 
     steps = scenario.horizon + 1
     replay = scenario.n_theta * train_config.replay_episodes * steps * (2 + 1 + 4)
-    predictor = scenario.n_theta * max(train_config.predictor_episodes, train_config.eval_episodes) * steps * (8 + 8 + 4)
+    episodes = max(train_config.predictor_episodes, train_config.blind_episodes, train_config.eval_episodes)
+    predictor = scenario.n_theta * episodes * steps * (8 + 8 + 4)
     needed = replay + predictor
     if needed > MODEL_BYTES_LIMIT:
         raise error(f"--preset {train_config.preset}: training {scenario.n_theta} configurations of {scenario.name!r} "
