@@ -58,7 +58,7 @@ def test_quick_experiment_comparison_puts_each_method_beside_its_limit(quick_exp
     main_results = pl.read_parquet(quick_experiment / "results.parquet")
     row = M.comparison(main_results).row(0, named=True)
     means = dict(M.mean_p_true_1_100(main_results).iter_rows())
-    assert row["learned"] == means["learned"] and row["exact-blind"] == means["exact-blind"]
+    assert abs(row["learned"] - means["learned"]) < 1e-12 and abs(row["exact-blind"] - means["exact-blind"]) < 1e-12
     assert abs(row["trajectory/exact-blind"] - means["trajectory"] / means["exact-blind"]) < 1e-12
     assert row["gap_limits"] > 0.2  # the planner's behaviour carries information the observations alone do not
 
