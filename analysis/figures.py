@@ -52,7 +52,7 @@ def fig_p_true(by_step: pl.DataFrame, path: Path, title: str = "Average true-con
         ax.fill_between(d[R.STEP], d["mean_p_true_lo"], d["mean_p_true_hi"], color=c, alpha=0.15, lw=0)
     ax.set(xlabel="step k", ylabel="mean P(true θ | Z₀:ₖ)", ylim=(0, 1.02), title=title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    ax.legend(loc="center right", fontsize=8)
     return _save(fig, path)
 
 

@@ -45,7 +45,8 @@ class LearnedState:
 
 PREDICTORS = ("policy", "blind")  # trained on trajectories of π_θ, or of the θ-blind explorer
 BEHAVIOURS = ("boltzmann", "uniform")
-_NAMES = {("policy", "boltzmann"): "learned", ("blind", "uniform"): "trajectory", ("policy", "uniform"): "trajectory-pi"}
+_NAMES = {("policy", "boltzmann"): "learned", ("blind", "uniform"): "trajectory",
+          ("policy", "uniform"): "trajectory-pi"}
 
 
 class LearnedMethod:

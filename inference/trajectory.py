@@ -22,19 +22,17 @@ from .learned import LearnedMethod
 from .methods import register_method
 
 
-def make_trajectory(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
-                    likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
-    """Factory of method ``trajectory``: the blind predictor, uniform actions (η plays no part)."""
-    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
-                         predictor="blind", behaviour="uniform")
+def _factory(predictor: str, name: str):
+    """The factory of method ``name``: uniform actions over the bank's ``predictor`` (η plays no part)."""
+
+    def make(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
+             likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
+        return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
+                             predictor=predictor, behaviour="uniform")
+
+    make.__name__ = f"make_{name.replace('-', '_')}"
+    return make
 
 
-def make_trajectory_pi(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,
-                       likelihood: str | None = None, xi: float | None = None, **_) -> LearnedMethod:
-    """Factory of the ablation ``trajectory-pi``: the predictor trained on π_θ, uniform actions."""
-    return LearnedMethod(scenario, load_bank(bank, scenario), eta=eta, likelihood=likelihood, xi=xi,
-                         predictor="policy", behaviour="uniform")
-
-
-register_method("trajectory", make_trajectory)
-register_method("trajectory-pi", make_trajectory_pi)
+register_method("trajectory", _factory("blind", "trajectory"))
+register_method("trajectory-pi", _factory("policy", "trajectory-pi"))
