@@ -23,8 +23,15 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block): ``percept CMD: error: … (see percept CMD --help)``."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="percept",
         description="Learn what a person perceives from how they move: record maze sessions, infer the "
                     "posterior over layouts, review it in rerun.",

@@ -92,8 +92,8 @@ def refused(capsys, monkeypatch, box: Sandbox, args: list[str], *names: str) -> 
     after = _snapshot(box.root)
     assert rc == 2, f"exit {rc} for {args}: {err}"
     assert "Traceback" not in err
-    errors = [line for line in err.splitlines() if ": error: " in line or line.startswith("usage:")]
-    errors = [line for line in errors if not line.startswith("usage:")]
+    assert not any(line.startswith("usage:") for line in err.splitlines()), err  # flag errors are one line too
+    errors = [line for line in err.splitlines() if ": error: " in line]
     assert len(errors) == 1, err
     for name in names:
         assert str(name) in errors[0], (name, errors[0])
