@@ -226,7 +226,9 @@ def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
         if p.is_dir():
             if next(p.rglob("*.parquet"), None) is None:
                 continue
-            scans.append(pl.scan_parquet(p, hive_partitioning=True, missing_columns="insert", extra_columns="ignore"))
+            # the parquet files only: a results folder often holds figures, reports and .rrd files beside them
+            scans.append(pl.scan_parquet(str(p / "**" / "*.parquet"), hive_partitioning=True, missing_columns="insert",
+                                         extra_columns="ignore"))
         elif p.is_file():
             scans.append(pl.scan_parquet(p, missing_columns="insert", extra_columns="ignore"))
         elif any(ch in str(s) for ch in "*?["):

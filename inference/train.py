@@ -198,14 +198,15 @@ def run_episodes(scenario: Scenario, policy, n_per_theta: int, rng: np.random.Ge
     return Episodes(r(z), r(actions), r(rewards), r(length), r(terminated))
 
 
-def agent_episodes(scenario: Scenario, agent, n_per_theta: int, seed: int) -> Episodes:
-    """``n_per_theta`` episodes of every θ by a recorder ``agent``, through the recorder's simulator
-    (one generator per (seed, θ, episode); episode indices offset past any recording's)."""
+def agent_episodes(scenario: Scenario, agent, episodes: range, seed: int) -> Episodes:
+    """Episodes ``episodes`` (indices) of every θ by a recorder ``agent``, through the recorder's
+    simulator (one generator per (seed, θ, episode), so a chunk of indices is the same whatever the
+    chunking; indices offset past any recording's)."""
     from recorder.simulate import simulate
 
-    n_theta = scenario.n_theta
+    n_theta, n_per_theta = scenario.n_theta, len(episodes)
     thetas = np.repeat(np.arange(n_theta), n_per_theta)
-    r = simulate(scenario, agent, thetas, np.tile(np.arange(n_per_theta), n_theta) + BLIND_EPISODE_OFFSET, seed=seed)
+    r = simulate(scenario, agent, thetas, np.tile(np.asarray(episodes), n_theta) + BLIND_EPISODE_OFFSET, seed=seed)
     shape = (n_theta, n_per_theta)
     return Episodes(z=np.maximum(r.z, 0).reshape(*shape, -1), actions=np.maximum(r.actions, 0).reshape(*shape, -1),
                     rewards=r.reward[:, 1:].astype(np.float32).reshape(*shape, -1), length=r.length.reshape(shape),
@@ -512,9 +513,11 @@ def _train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool, pro
     from recorder.agents import make_agent
 
     options = {"epsilon": config.explorer_epsilon} if config.blind_agent == "explorer" else {}
+    blind_agent = make_agent(config.blind_agent, scenario, eta, **options)
     blind_data = Replay(scenario.n_theta, config.blind_episodes, scenario.horizon)
-    blind_data.add(agent_episodes(scenario, make_agent(config.blind_agent, scenario, eta, **options),
-                                  config.blind_episodes, config.seed))
+    for lo in range(0, config.blind_episodes, 64):  # in chunks: the simulator's arrays are ~64 bytes a step
+        blind_data.add(agent_episodes(scenario, blind_agent, range(lo, min(lo + 64, config.blind_episodes)),
+                                      config.seed))
     fit(blind, bopt, blind_data, config.blind_steps, bstep0, 6, "blind",
         lambda step: checkpoint(config.drqn_iterations, config.predictor_steps, step))
 

@@ -56,6 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: finish files as interrupted, like Ctrl-C
     from recorder import RecordingError, ScenarioError, ScenarioWarning
 
     def one_line_warning(message, category, filename, lineno, file=None, line=None):

@@ -79,6 +79,7 @@ class RescueEnv(gym.Env):
         self._u = episode_uniforms(self._seed, np.array([theta]), np.array([self._episode]), self.scenario.horizon)[0]
         self._state = reset(world, np.array([theta]))
         self._k = 0
+        self._done = False
         self._z = int(observe(world, self._state, self._u[0, U_OBSERVE:U_OBSERVE + 1])[0])
         return self._observation(), self._info()
 
@@ -86,6 +87,8 @@ class RescueEnv(gym.Env):
         """Apply ``action`` (0..3); returns (z_{k+1}, reward, terminated, truncated, info)."""
         if self._state is None:
             raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("the episode has ended (terminated or truncated); call reset() before step()")
         if not self.action_space.contains(action):
             raise ValueError(f"action {action!r} is not one of 0..{self.action_space.n - 1}")
         world = self.scenario.world
@@ -95,6 +98,7 @@ class RescueEnv(gym.Env):
         self._z = int(observe(world, self._state, self._u[self._k, U_OBSERVE:U_OBSERVE + 1])[0])
         terminated = bool(terminated[0])
         truncated = not terminated and self._k >= self.scenario.horizon
+        self._done = terminated or truncated
         return self._observation(), float(reward[0]), terminated, truncated, self._info()
 
     def _observation(self) -> np.ndarray:

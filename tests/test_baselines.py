@@ -140,8 +140,9 @@ def test_trajectory_baseline_is_invariant_to_the_theta_blind_policy_that_made_it
 
 
 def test_explorer_actions_do_not_depend_on_theta(rescue):
-    """Fed the same observations and uniforms, the explorer acts the same whatever the true θ it is told,
-    and it guesses different layouts in different episodes."""
+    """Fed the same observations and uniforms, the explorer acts the same whatever the true θ (and rescued
+    set) it is told; and since it guesses a layout per episode, where cell 5 holds an injury it walks in
+    there in some episodes and not in others (about half of its guesses have that injury)."""
     from recorder.agents import ExplorerAgent
 
     gen = np.random.default_rng(0)
@@ -153,5 +154,22 @@ def test_explorer_actions_do_not_depend_on_theta(rescue):
         rescued = gen.integers(0, rescue.world.n_masks, n)
         u = gen.random(n)
         assert np.array_equal(a(z, rescued, u), b(z, np.zeros(n, dtype=np.int64), u))
-    guesses = np.minimum((np.random.default_rng(1).random(n) * rescue.n_theta).astype(int), rescue.n_theta - 1)
-    assert len(np.unique(guesses)) > 10
+    theta = rescue.theta_of_cells({"1": "empty", "2": "empty", "3": "empty", "4": "empty", "5": "injury"})
+    cell5 = rescue.world.index_of[rescue.cell_position("5")]
+    r = simulate(rescue, agent, np.full(200, theta), seed=0)
+    visited = np.array([(r.pos[i, : r.length[i] + 1] == cell5).any() for i in range(200)])
+    assert 0.2 < visited.mean() < 0.8  # 0.435 measured
+
+
+def test_blind_training_data_is_the_same_whatever_the_chunking(tiny):
+    """The explorer's episodes for the blind predictor, generated in chunks, equal one whole batch."""
+    from inference.train import Replay, agent_episodes
+
+    agent = make_agent("explorer", tiny, tiny.eta)
+    whole, chunked = Replay(tiny.n_theta, 100, tiny.horizon), Replay(tiny.n_theta, 100, tiny.horizon)
+    whole.add(agent_episodes(tiny, agent, range(100), seed=3))
+    for lo in range(0, 100, 64):
+        chunked.add(agent_episodes(tiny, agent, range(lo, min(lo + 64, 100)), seed=3))
+    for key in ("z", "actions", "rewards", "length", "terminated"):
+        assert torch.equal(getattr(whole, key), getattr(chunked, key)), key
+    assert whole.terminated.any() and not whole.terminated.all()

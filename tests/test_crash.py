@@ -1,4 +1,4 @@
-"""Crash test: `percept record` killed with SIGKILL, SIGTERM or SIGINT at many moments, including the
+"""Crash test: `percept record` killed with SIGKILL, SIGTERM, SIGINT or SIGHUP at many moments, including the
 first hundred milliseconds after its first file appears. Every file left is readable, `percept infer`
 over the folder succeeds, and each file holds a prefix of the episode the simulator would have given
 (a kill loses at most the steps after the last flush, and never corrupts the ones before).
@@ -88,8 +88,8 @@ def _check_folder(out: Path, sig: int, tmp: Path) -> int:
 
 MOMENTS = [(signal.SIGKILL, 0.0), (signal.SIGKILL, 0.03), (signal.SIGKILL, 0.3),
            (signal.SIGTERM, 0.0), (signal.SIGTERM, 0.05), (signal.SIGTERM, 0.3),
-           (signal.SIGINT, 0.0), (signal.SIGINT, 0.08), (signal.SIGINT, 0.3)]
-MORE = [(sig, d) for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT)
+           (signal.SIGINT, 0.0), (signal.SIGINT, 0.08), (signal.SIGINT, 0.3), (signal.SIGHUP, 0.05)]
+MORE = [(sig, d) for sig in (signal.SIGKILL, signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
         for d in (0.001, 0.005, 0.01, 0.02, 0.04, 0.06, 0.1, 0.5, 1.0)]
 
 
@@ -111,5 +111,5 @@ def test_killed_recorder_leaves_readable_files(tmp_path, sig, delay_s, capsys):
 @pytest.mark.slow
 @pytest.mark.parametrize("sig, delay_s", MORE, ids=[f"{signal.Signals(s).name}-{d * 1000:.0f}ms" for s, d in MORE])
 def test_killed_recorder_leaves_readable_files_at_more_moments(tmp_path, sig, delay_s, capsys):
-    """As above, at 27 more moments."""
+    """As above, at 36 more moments."""
     _case(tmp_path, sig, delay_s, capsys)

@@ -84,3 +84,5 @@ def test_report_command_rebuilds_figures_from_results(quick_experiment, tmp_path
     text = (out / "report.md").read_text()
     assert "Mean P(true θ)" in text and "MAP accuracy" in text and "brier" in text and "log_loss" in text
     assert main(["report", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    # the whole experiment folder (figures, report.md, recordings and .rrd beside the parquet files)
+    assert main(["report", str(quick_experiment), "--out", str(tmp_path / "folder")]) == 0

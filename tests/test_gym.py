@@ -59,3 +59,18 @@ def test_reset_without_seed_continues_with_the_next_episode(rescue):
         np.testing.assert_array_equal(x, y)
     with pytest.raises(ValueError, match="configurations 0..31"):
         env.reset(options={"theta": 32})
+
+
+def test_stepping_past_the_end_asks_for_reset():
+    """After the horizon (or termination) step() is a clear error, not an index error."""
+    env = RescueEnv("rescue")
+    env.reset(seed=0, options={"theta": 3})
+    ended = False
+    for _ in range(env.scenario.horizon):
+        *_, terminated, truncated, _ = env.step(0)
+        if terminated or truncated:
+            ended = True
+            break
+    assert ended
+    with pytest.raises(RuntimeError, match="call reset"):
+        env.step(0)

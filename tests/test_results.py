@@ -78,6 +78,8 @@ def test_scan_results_reads_hive_partitions(tmp_path):
                           R.P_TRUE: [0.5, 0.7, 0.2]})
     R.write_results(frame.filter(pl.col(R.RECORDING) == "a"), tmp_path / "human_eta=0.1" / "part.parquet")
     R.write_results(frame.filter(pl.col(R.RECORDING) == "b"), tmp_path / "human_eta=10" / "x" / "part.parquet")
+    (tmp_path / "report.md").write_text("# a report beside the results")  # other files in the folder are skipped
+    (tmp_path / "human_eta=10" / "fig4.png").write_bytes(b"\x89PNG")
     got = R.scan_results(tmp_path).group_by("human_eta").agg(pl.len()).sort("human_eta").collect()
     assert_frame_equal(got, pl.DataFrame({"human_eta": [0.1, 10.0], "len": pl.Series([2, 1], dtype=pl.UInt32)}))
     globbed = R.scan_results(str(tmp_path / "**" / "*.parquet")).collect()
