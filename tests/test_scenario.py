@@ -65,9 +65,18 @@ def test_defaults_fill_missing_tables():
     (lambda t: t.replace("#S1H#", "#S1.#"), "has no injury"),
     (lambda t: t.replace('name = "t"', 'name = "t"\ngrid2 = 1'), "grid2: unknown key"),
     (lambda t: t + "[reward\n", "not valid TOML"),
+    (lambda t: t.replace('name = "t"', 'name = "../x"'), "name: '../x' is not a safe file name"),
+    (lambda t: t.replace('name = "t"', 'name = "a/b"'), "name: 'a/b' is not a safe file name"),
+    (lambda t: t + "[reward]\ninjury = nan\n", "reward.injury: must be a finite number, got nan"),
+    (lambda t: t + "[reward]\nstep = inf\n", "reward.step: must be a finite number, got inf"),
+    (lambda t: t + "[human]\neta = nan\n", "human.eta: must be a finite number"),
+    (lambda t: t + "[human]\neta = inf\n", "human.eta: must be a finite number"),
+    (lambda t: t + "[reward]\ngamma = 0.9999\n", "reward.gamma: must lie in [0, 0.999]"),
+    (lambda t: t + "[episode]\nhorizon = 100000000000\n", "episode.horizon: must lie in [1, 1e+07]"),
 ])
 def test_bad_scenarios_name_the_file_and_field(edit, message):
-    """Every malformed scenario fails with a message naming the file and the field or grid line."""
+    """Every malformed scenario fails with a message naming the file and the field or grid line; names that
+    would leave --out and non-finite or out-of-range numbers too."""
     with pytest.raises(ScenarioError) as e:
         parse_scenario(edit(BASE), origin="bad.toml")
     assert str(e.value).startswith("bad.toml: ")
@@ -95,23 +104,6 @@ def test_tiny_world_tables(tiny):
     open_theta = [t for t in range(tiny.n_theta) if tiny.theta_cells(t)["1"] != "wall"]
     assert (w.next_pos[wall_theta, start, right] == start).all()
     assert (w.next_pos[open_theta, start, right] == cell1).all()
-
-
-@pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace('name = "t"', 'name = "../x"'), "name: '../x' is not a safe file name"),
-    (lambda t: t.replace('name = "t"', 'name = "a/b"'), "name: 'a/b' is not a safe file name"),
-    (lambda t: t + "[reward]\ninjury = nan\n", "reward.injury: must be a finite number, got nan"),
-    (lambda t: t + "[reward]\nstep = inf\n", "reward.step: must be a finite number, got inf"),
-    (lambda t: t + "[human]\neta = nan\n", "human.eta: must be a finite number"),
-    (lambda t: t + "[human]\neta = inf\n", "human.eta: must be a finite number"),
-    (lambda t: t + "[reward]\ngamma = 0.9999\n", "reward.gamma: must lie in [0, 0.999]"),
-    (lambda t: t + "[episode]\nhorizon = 100000000000\n", "episode.horizon: must lie in [1, 1e+07]"),
-])
-def test_unsafe_names_and_numbers_are_refused(edit, message):
-    """Names that would leave --out and non-finite or out-of-range numbers name the field."""
-    with pytest.raises(ScenarioError) as e:
-        parse_scenario(edit(BASE), origin="bad.toml")
-    assert str(e.value).startswith("bad.toml: ") and message in str(e.value)
 
 
 def test_too_large_a_scenario_is_refused_before_allocating():
