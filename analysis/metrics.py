@@ -14,8 +14,7 @@ import polars as pl
 
 from . import results as R
 
-# what identifies one posterior trace: the same recording can be replayed by several methods and η
-TRACE_KEY = (R.RECORDING, R.METHOD, R.ETA, R.USE_ACTIONS)
+TRACE_KEY = R.TRACE_COLUMNS  # what identifies one posterior trace (one home: analysis.results)
 Z_95 = 1.959963984540054
 HEADLINE_STEPS = (14, 30, 50, 100)
 

@@ -12,24 +12,21 @@ from pathlib import Path
 
 import numpy as np
 
-from inference.engine import log_normalise, observation_indices
+from inference import OnlineFilter
 from inference.methods import make_method
 from recorder import load_scenario, make_agent, read, record
 
 
 def before_after(method, episodes) -> np.ndarray:
-    """[R, 2]: P(true θ) after the last observation, before and after conditioning on the end."""
+    """[R, 2]: P(true θ) after the last observation, before and after conditioning on the end (the
+    engine's own online filter; ground truth only scores)."""
     out = []
     for ep in episodes:
-        z, theta = observation_indices(ep), ep.ground_truth.theta
-        blind = ep.without_ground_truth()
-        state, ll = method.start(z[:1])
-        cum = ll[0].copy()
-        for k in range(1, len(z)):
-            state, ll = method.step(state, z[k:k + 1], None)
-            cum += ll[0]
-        end = method.end(state, np.array([blind.end_reason == "terminated"]))[0]
-        out.append((np.exp(log_normalise(cum))[theta], np.exp(log_normalise(cum + end))[theta]))
+        live = OnlineFilter(method)
+        for rc in ep.without_ground_truth().observations:
+            before = live.update(tuple(rc))
+        after = live.finish(ep.end_reason == "terminated")
+        out.append((before.posterior[ep.ground_truth.theta], after.posterior[ep.ground_truth.theta]))
     return np.array(out)
 
 
