@@ -31,6 +31,10 @@ class Executor(Protocol):
     name: str
     retries: int
 
+    @property
+    def parallelism(self) -> int:
+        """How many shards run at once."""
+
     def map(self, fn: Callable[..., Any], shards: Sequence[Any], *, desc: str, weights: Sequence[int] | None = None,
             attempts_dir: Path | None = None, **common) -> list[Any]:
         """``[fn(shard, **common) for shard in shards]``; ``weights`` (per shard) drive the progress bar;
@@ -47,6 +51,8 @@ def _bar(total: int, desc: str, quiet: bool):
 
 class LocalExecutor:
     name = "local"
+
+    parallelism = 1
 
     def __init__(self, quiet: bool = False):
         self.quiet, self.retries = quiet, 0
@@ -137,6 +143,11 @@ class RayExecutor:
             attempts = sum(1 for _ in Path(marks).iterdir())
             self.retries += max(0, attempts - len(shards))
         return results
+
+    @property
+    def parallelism(self) -> int:
+        """Tasks the cluster runs at once: its CPUs over each task's."""
+        return max(1, int(self._ray.cluster_resources().get("CPU", 1)) // self.cpus_per_task)
 
     def _cancel(self, pending: list) -> None:
         """Stop the shards still queued or running and wait for them, so none writes after a failure."""

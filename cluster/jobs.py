@@ -7,17 +7,24 @@ resolved by the driver), each giving the same result wherever it runs.
   a retried shard writes its files again, over what a killed attempt left.
 - :func:`infer_block`: a block of recordings through a method, into one results part written whole
   under a temporary name and renamed (a retried block never leaves half a part), or returned.
+- :func:`train_group`: a group of θ trained into its part of a bank (:mod:`inference.training.groups`),
+  checkpointed as it goes; a retried group resumes from its last checkpoint, and a part finished
+  for the same config is kept.
 
-:func:`record_sharded` and :func:`infer_sharded` cut a job into those shards and run them.
+:func:`record_sharded`, :func:`infer_sharded` and :func:`train_sharded` cut a job into those shards
+and run them.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import shutil
+import time
 from pathlib import Path
 from typing import Any
 
 from recorder import Scenario
+from recorder.storage import absolute, location
 
 
 SHARD_EPISODES = 256  # episodes per record shard (one lockstep batch of the recorder)
@@ -58,7 +65,7 @@ def infer_block(block: tuple[int, list[str]], *, method: str, eta: float | None,
 
     index, paths = block
     skipped: list[tuple[str, str]] = []
-    episodes = read_all([Path(p) for p in paths], strict=strict, quiet=True,
+    episodes = read_all([location(p) for p in paths], strict=strict, quiet=True,
                         on_skip=lambda p, message: skipped.append((str(p), message)))
     result: dict[str, Any] = {"index": index, "rows": 0, "recordings": 0, "skipped": skipped, "last_p_true": [],
                               "part": None, "frame": None}
@@ -92,6 +99,48 @@ def infer_sharded(executor, paths: list, block_size: int, *, method: str, attemp
     """The recordings ``paths`` in blocks of ``block_size`` through :func:`infer_block` on ``executor``
     (paths resolved for the workers); one result per block, in order. ``options``: the rest of
     :func:`infer_block`'s arguments."""
-    blocks = list(enumerate(shards_of([str(Path(p).resolve()) for p in paths], block_size)))
+    blocks = list(enumerate(shards_of([absolute(p) for p in paths], block_size)))
     return executor.map(infer_block, blocks, desc=f"infer {method}", weights=[len(b) for _, b in blocks],
                         attempts_dir=attempts_dir, method=method, **options)
+
+
+def train_group(group: tuple[Scenario, str, Any, int, list[int]]) -> dict[str, Any]:
+    """Train group ``(scenario, bank folder, config, index, members)`` into ``<bank>/groups/g<index>``:
+    resumed from its checkpoint where one is there (a killed attempt's, or the run's before
+    ``--resume``), kept as it is where the part is already finished for this config. Returns the part's
+    folder and whether it was trained now."""
+    from inference.training import CHECKPOINT_FILE, train
+    from inference.training.groups import part_folder, part_is_done
+
+    scenario, out, config, index, members = group
+    folder = part_folder(Path(out), index)
+    if part_is_done(folder, scenario, config, members):
+        return {"part": str(folder), "trained": False}
+    train(scenario, folder, config, resume=(folder / CHECKPOINT_FILE).is_file(), progress=False, members=members)
+    return {"part": str(folder), "trained": True}
+
+
+def train_sharded(executor, jobs: list[tuple[Scenario, Path, Any]], n_groups: int, *, resume: bool = False,
+                  attempts_dir: Path | None = None) -> list[Path]:
+    """The banks of ``jobs`` (scenario, folder, config), each in ``n_groups`` groups of θ, all as tasks of
+    one map on ``executor`` (:func:`train_group`), then each merged into its folder: the members of one
+    run with that config. Without ``resume`` the parts of an earlier run are removed first."""
+    from inference.training.groups import GROUPS_DIR, merge_parts, theta_groups
+
+    t0 = time.perf_counter()
+    shards = []
+    for scenario, out, config in jobs:
+        out = Path(out).resolve()
+        if not resume:
+            shutil.rmtree(out / GROUPS_DIR, ignore_errors=True)
+        shards += [(scenario, str(out), config, i, g) for i, g in enumerate(theta_groups(scenario.n_theta, n_groups))]
+    names = sorted({s.name for s, *_ in jobs})
+    done = executor.map(train_group, shards, desc=f"train {', '.join(names)} ({len(shards)} groups)",
+                        weights=[len(s[-1]) for s in shards], attempts_dir=attempts_dir)
+    wall = time.perf_counter() - t0
+    banks = []
+    for scenario, out, config in jobs:
+        out = Path(out).resolve()
+        parts = [Path(d["part"]) for s, d in zip(shards, done, strict=True) if s[1] == str(out)]
+        banks.append(merge_parts(scenario, out, parts, config, wall))
+    return banks

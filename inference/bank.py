@@ -14,6 +14,7 @@ import hashlib
 import json
 import math
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -23,6 +24,7 @@ import torch
 
 from recorder import Scenario
 from recorder._version import __version__
+from recorder.storage import is_file, join, location, read_bytes
 
 from .models import DRQN, Predictor
 
@@ -44,7 +46,7 @@ class Bank:
     """A loaded model bank: the three ensembles (in eval mode) and the metadata of ``bank.json``.
     ``predictor`` learned from trajectories of π_θ; ``blind`` from the θ-blind ``explorer``'s."""
 
-    path: Path
+    path: Path | str  # a str for a URL
     meta: dict[str, Any]
     drqn: DRQN
     predictor: Predictor
@@ -68,13 +70,17 @@ def theta_order(scenario: Scenario) -> list[dict[str, str]]:
     return [scenario.theta_cells(t) for t in range(scenario.n_theta)]
 
 
-def build_models(architecture: dict[str, int], seed: int = 0) -> tuple[DRQN, Predictor, Predictor]:
+def build_models(architecture: dict[str, int], seed: int = 0,
+                 members: Sequence[int] | None = None) -> tuple[DRQN, Predictor, Predictor]:
     """Fresh ensembles of the given architecture (``n_theta``, ``n_cells``, ``hidden`` of the DRQN,
-    ``predictor_hidden``, ``head_hidden``): the DRQN, the predictor and the blind predictor."""
+    ``predictor_hidden``, ``head_hidden``): the DRQN, the predictor and the blind predictor; of the
+    θ ``members`` only (default: all), each initialised as in the whole bank."""
     a = architecture
-    return (DRQN(a["n_theta"], a["n_cells"], a["hidden"], a["head_hidden"], seed=seed),
-            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed),
-            Predictor(a["n_theta"], a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2))
+    members = range(a["n_theta"]) if members is None else members
+    n = len(members)
+    return (DRQN(n, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed, members=members),
+            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members),
+            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2, members=members))
 
 
 def file_sha256(path: Path) -> str:
@@ -100,20 +106,24 @@ def write_model_files(folder: Path, weights_name: str, meta_name: str, tensors: 
     return folder / meta_name
 
 
-def read_model_files(folder: Path, weights_name: str, meta_name: str, scenario: Scenario, required: tuple[str, ...],
-                     missing_hint: str) -> tuple[dict[str, Any], dict[str, torch.Tensor], Path, Path]:
+def read_model_files(folder: Path | str, weights_name: str, meta_name: str, scenario: Scenario,
+                     required: tuple[str, ...], missing_hint: str) -> tuple[dict[str, Any], dict[str, torch.Tensor], Any, Any]:
     """The one reader of model files: (metadata, tensors, metadata path, weights path) of a folder
     written by :func:`write_model_files`, checked to be JSON with the ``required`` fields, made for
     ``scenario`` (field ``scenario_sha256``), and with intact weights (field ``weights_sha256``);
-    a :class:`BankError` naming the file and the field. Nothing is unpickled."""
+    a :class:`BankError` naming the file and the field. Nothing is unpickled. ``folder`` may be an
+    fsspec URL (:mod:`recorder.storage`); the weights are read once, and the bytes checked are the
+    bytes loaded."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_file
+    from safetensors.torch import load
 
-    meta_path, weights = Path(folder) / meta_name, Path(folder) / weights_name
-    if not meta_path.is_file():
+    meta_path, weights = join(folder, meta_name), join(folder, weights_name)
+    if not is_file(meta_path):
         raise BankError(f"{meta_path}: not found ({missing_hint})")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = json.loads(read_bytes(meta_path).decode())
+    except OSError as e:
+        raise BankError(f"{meta_path}: cannot read ({e.strerror or e})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise BankError(f"{meta_path}: not valid JSON ({e}); the file is truncated or corrupted") from None
     if not isinstance(meta, dict):
@@ -128,13 +138,17 @@ def read_model_files(folder: Path, weights_name: str, meta_name: str, scenario: 
         raise BankError(f"{meta_path}: field 'scenario_sha256' is {meta['scenario_sha256'][:12]}… (scenario "
                         f"{meta.get('scenario_name')!r}), but the recordings' scenario {scenario.name!r} is "
                         f"{scenario.sha256[:12]}…: trained for another scenario; retrain with `percept train`")
-    if not weights.is_file():
-        raise BankError(f"{weights}: not found")
-    if file_sha256(weights) != meta["weights_sha256"]:
+    try:
+        data = read_bytes(weights)
+    except FileNotFoundError:
+        raise BankError(f"{weights}: not found") from None
+    except OSError as e:
+        raise BankError(f"{weights}: cannot read ({e.strerror or e})") from None
+    if hashlib.sha256(data).hexdigest() != meta["weights_sha256"]:
         raise BankError(f"{weights}: sha256 differs from field 'weights_sha256' of {meta_path}: the weights file is "
                         f"truncated or corrupted")
     try:
-        tensors = load_file(str(weights))
+        tensors = load(data)
     except (SafetensorError, OSError, ValueError) as e:
         raise BankError(f"{weights}: cannot read safetensors ({e})") from None
     return meta, tensors, meta_path, weights
@@ -144,7 +158,7 @@ def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor
               xi: float, likelihood: str, architecture: dict[str, int], train_config: dict, seed: int,
               metrics: dict) -> Path:
     """Write a bank folder (weights, then metadata last, so a half-written bank fails to load)."""
-    tensors = {f"{prefix}{k}": v for prefix, module in _members(drqn, predictor, blind)
+    tensors = {f"{prefix}{k}": v for prefix, module in ensembles(drqn, predictor, blind)
                for k, v in module.state_dict().items()}
     meta = {"format": BANK_FORMAT, "scenario_name": scenario.name, "scenario_sha256": scenario.sha256,
             "thetas": theta_order(scenario), "eta": float(eta), "xi": float(xi), "likelihood": likelihood,
@@ -153,7 +167,7 @@ def save_bank(folder: Path, scenario: Scenario, drqn: DRQN, predictor: Predictor
     return Path(folder)
 
 
-def _members(drqn: DRQN, predictor: Predictor, blind: Predictor) -> tuple[tuple[str, Any], ...]:
+def ensembles(drqn: DRQN, predictor: Predictor, blind: Predictor) -> tuple[tuple[str, Any], ...]:
     """(tensor-name prefix, module) of each ensemble in the weights file."""
     return (("drqn.", drqn), ("predictor.", predictor), ("blind.", blind))
 
@@ -168,9 +182,9 @@ def shipped_bank(scenario_name: str) -> Path:
 
 
 def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
-    """Load the bank in ``folder`` (None: the one shipped for ``scenario``), checking that it was
-    trained for exactly ``scenario`` and that its files are intact."""
-    folder = shipped_bank(scenario.name) if folder is None else Path(folder)
+    """Load the bank in ``folder`` (a path or an fsspec URL; None: the one shipped for ``scenario``),
+    checking that it was trained for exactly ``scenario`` and that its files are intact."""
+    folder = shipped_bank(scenario.name) if folder is None else location(folder)
     meta, tensors, meta_path, weights = read_model_files(folder, WEIGHTS_FILE, META_FILE, scenario, _REQUIRED,
                                                          f"{folder} is not a model bank folder")
     _check_meta(meta, meta_path)
@@ -186,8 +200,8 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         raise BankError(f"{meta_path}: field 'architecture' has {arch['n_theta']} members over {arch['n_cells']} "
                         f"cells; scenario {scenario.name!r} has {scenario.n_theta} and {scenario.world.n_free}")
     drqn, predictor, blind = build_models(arch)
-    check_tensors(tensors, weights, dict(_members(drqn, predictor, blind)))
-    for prefix, module in _members(drqn, predictor, blind):  # names, shapes, dtypes, values checked above
+    check_tensors(tensors, weights, dict(ensembles(drqn, predictor, blind)))
+    for prefix, module in ensembles(drqn, predictor, blind):  # names, shapes, dtypes, values checked above
         module.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
         module.eval()
         module.requires_grad_(False)

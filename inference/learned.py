@@ -226,12 +226,14 @@ class DrqnAgent:
     """A simulated human acting by the DRQN, which sees only the observations: by π_θ(a | h) =
     softmax(η Q_θ(h, ·)) (``boltzmann``, the paper's test setting), by argmax Q_θ (``greedy``), or
     ε-greedily (``epsilon``: with the step's uniform u < ε the action ⌊4u/ε⌋, else the argmax). The
-    DRQN is a bank's (``bank``) or, during training, the ensemble being trained (``model``)."""
+    DRQN is a bank's (``bank``) or, during training, the ensemble being trained (``model``), whose
+    members are the θ ``members`` (default: every θ, in order)."""
 
     name = "drqn"
 
     def __init__(self, scenario: Scenario, eta: float | None = None, bank: Path | str | None = None, *,
-                 model: DRQN | None = None, mode: str = "boltzmann", epsilon: float = 0.0):
+                 model: DRQN | None = None, mode: str = "boltzmann", epsilon: float = 0.0,
+                 members: np.ndarray | None = None):
         if mode not in DRQN_MODES:
             raise ValueError(f"drqn agent mode {mode!r}: choose one of {', '.join(DRQN_MODES)}")
         self.scenario, self.mode, self.epsilon = scenario, mode, float(epsilon)
@@ -239,6 +241,7 @@ class DrqnAgent:
             b = load_bank(bank, scenario)
             model, eta = b.drqn, b.eta if eta is None else eta
         self.model = model
+        self.members = np.arange(scenario.n_theta) if members is None else np.asarray(members, dtype=np.int64)
         self.eta = None if eta is None else float(eta)
         if mode == "boltzmann" and self.eta is None:
             raise ValueError("a drqn agent acting by softmax(η Q) needs η")
@@ -246,7 +249,7 @@ class DrqnAgent:
     def begin(self, thetas: np.ndarray):
         thetas = np.asarray(thetas, dtype=np.int64)
         n = len(thetas)
-        shape, members = _member_layout(thetas, self.scenario.n_theta)
+        shape, members = _member_layout(thetas, self.members)
         model = self.model if members is None else take_members(self.model, torch.from_numpy(members))
         state = None
 
@@ -267,14 +270,20 @@ class DrqnAgent:
         return act
 
 
-def _member_layout(thetas: np.ndarray, n_theta: int) -> tuple[tuple[int, int], np.ndarray | None]:
-    """How a batch of episodes maps onto ensemble members: ([members, per member], member index or
-    None for all members in order). θ-major batches with the same count per θ (training's layout)
-    run as [Θ, B] on the ensemble itself; any other batch as one member per episode."""
-    n = len(thetas)
-    if n and n % n_theta == 0 and np.array_equal(thetas, np.repeat(np.arange(n_theta), n // n_theta)):
-        return (n_theta, n // n_theta), None
-    return (n, 1), thetas
+def _member_layout(thetas: np.ndarray, members: np.ndarray) -> tuple[tuple[int, int], np.ndarray | None]:
+    """How a batch of episodes maps onto the ensemble's members (their θ ``members``): ([members, per
+    member], member index or None for all members in order). θ-major batches with the same count per
+    member (training's layout) run as [Θ, B] on the ensemble itself; any other batch as one member per
+    episode."""
+    n, m = len(thetas), len(members)
+    if n and n % m == 0 and np.array_equal(thetas, np.repeat(members, n // m)):
+        return (m, n // m), None
+    position = np.full(int(max(members.max(), thetas.max(initial=0))) + 1, -1)
+    position[members] = np.arange(m)
+    index = position[thetas]
+    if (index < 0).any():
+        raise ValueError(f"θ {int(thetas[index < 0][0])} is not a member of this DRQN ensemble")
+    return (n, 1), index
 
 
 register_method("learned", make_learned)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -31,8 +32,21 @@ HEAD_HIDDEN = 64  # width of every head's hidden layer
 LSTMState = tuple[torch.Tensor, torch.Tensor]  # (h, c), each [Θ, B, H]
 
 
-def _uniform(generator: torch.Generator, shape: tuple[int, ...], bound: float) -> nn.Parameter:
-    return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
+class MemberInit:
+    """The initial values of an ensemble, drawn per member: member θ's parameters come from a generator
+    seeded by (``seed``, ``stream``, θ) alone, so a member starts alike whichever members are built
+    beside it (θ groups trained on separate workers, see :mod:`inference.training.draws`).
+    ``members``: the members' θ indices."""
+
+    def __init__(self, seed: int, stream: int, members: Sequence[int]):
+        import numpy as np
+
+        self.generators = [torch.Generator().manual_seed(int(np.random.SeedSequence([seed, stream, int(t)])
+                                                                .generate_state(1)[0])) for t in members]
+
+    def uniform(self, shape: tuple[int, ...], bound: float) -> nn.Parameter:
+        """A parameter [Θ, *shape] uniform in [-bound, bound], member by member."""
+        return nn.Parameter(torch.stack([(torch.rand(shape, generator=g) * 2 - 1) * bound for g in self.generators]))
 
 
 class EnsembleLSTM(nn.Module):
@@ -43,13 +57,13 @@ class EnsembleLSTM(nn.Module):
     as in :class:`torch.nn.LSTM`.
     """
 
-    def __init__(self, n_members: int, n_inputs: int, hidden: int, generator: torch.Generator):
+    def __init__(self, n_inputs: int, hidden: int, init: MemberInit):
         super().__init__()
         bound = 1.0 / math.sqrt(hidden)
         self.hidden = hidden
-        self.w_x = _uniform(generator, (n_members, n_inputs, 4 * hidden), bound)  # W_ih^T rows
-        self.w_h = _uniform(generator, (n_members, hidden, 4 * hidden), bound)  # W_hh^T
-        bias = _uniform(generator, (n_members, 1, 4 * hidden), bound)
+        self.w_x = init.uniform((n_inputs, 4 * hidden), bound)  # W_ih^T rows
+        self.w_h = init.uniform((hidden, 4 * hidden), bound)  # W_hh^T
+        bias = init.uniform((1, 4 * hidden), bound)
         with torch.no_grad():
             bias[..., hidden: 2 * hidden] += 1.0  # forget gate starts open
         self.bias = bias
@@ -79,11 +93,11 @@ class EnsembleLSTM(nn.Module):
 class EnsembleLinear(nn.Module):
     """Θ independent affine maps: x [Θ, ..., in] -> [Θ, ..., out]."""
 
-    def __init__(self, n_members: int, n_in: int, n_out: int, generator: torch.Generator):
+    def __init__(self, n_in: int, n_out: int, init: MemberInit):
         super().__init__()
         bound = 1.0 / math.sqrt(n_in)
-        self.weight = _uniform(generator, (n_members, n_in, n_out), bound)
-        self.bias = _uniform(generator, (n_members, 1, n_out), bound)
+        self.weight = init.uniform((n_in, n_out), bound)
+        self.bias = init.uniform((1, n_out), bound)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         shape = x.shape
@@ -95,12 +109,12 @@ class DRQN(nn.Module):
     """Behaviour model (II): Q_θ(h_k, a) from the observation history, for every member θ."""
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = DRQN_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0):
+                 seed: int = 0, members: Sequence[int] | None = None):
         super().__init__()
-        g = torch.Generator().manual_seed(seed)
-        self.lstm = EnsembleLSTM(n_members, n_cells, hidden, g)
-        self.fc = EnsembleLinear(n_members, hidden, head_hidden, g)
-        self.q = EnsembleLinear(n_members, head_hidden, N_ACTIONS, g)
+        init = MemberInit(seed, 0, range(n_members) if members is None else members)
+        self.lstm = EnsembleLSTM(n_cells, hidden, init)
+        self.fc = EnsembleLinear(hidden, head_hidden, init)
+        self.q = EnsembleLinear(head_hidden, N_ACTIONS, init)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] free-cell indices; returns (Q [Θ, B, T, A], state)."""
@@ -116,16 +130,16 @@ class Predictor(nn.Module):
     """
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = PREDICTOR_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0):
+                 seed: int = 0, members: Sequence[int] | None = None):
         super().__init__()
-        g = torch.Generator().manual_seed(seed + 1)
-        self.lstm = EnsembleLSTM(n_members, n_cells, hidden, g)
-        self.fc = EnsembleLinear(n_members, hidden, head_hidden, g)
-        self.action_embedding = _uniform(g, (n_members, N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
-        self.categorical = EnsembleLinear(n_members, head_hidden, n_cells, g)
-        self.mean = EnsembleLinear(n_members, head_hidden, 2, g)
-        self.end_fc = EnsembleLinear(n_members, hidden, head_hidden, g)
-        self.end = EnsembleLinear(n_members, head_hidden, 1, g)
+        init = MemberInit(seed, 1, range(n_members) if members is None else members)
+        self.lstm = EnsembleLSTM(n_cells, hidden, init)
+        self.fc = EnsembleLinear(hidden, head_hidden, init)
+        self.action_embedding = init.uniform((N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
+        self.categorical = EnsembleLinear(head_hidden, n_cells, init)
+        self.mean = EnsembleLinear(head_hidden, 2, init)
+        self.end_fc = EnsembleLinear(hidden, head_hidden, init)
+        self.end = EnsembleLinear(head_hidden, 1, init)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""

@@ -10,6 +10,7 @@ prediction is uniform: it has no behaviour model.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,9 +20,10 @@ import torch
 from torch import nn
 
 from recorder import Scenario
+from recorder.storage import join, location, read_bytes
 
 from .bank import META_FILE as BANK_META_FILE
-from .bank import BankError, check_tensors, file_sha256, read_model_files, shipped_bank, write_model_files
+from .bank import BankError, check_tensors, read_model_files, shipped_bank, write_model_files
 from .methods import register_method
 
 WEIGHTS_FILE = "supervised.safetensors"
@@ -140,8 +142,9 @@ def save_supervised(folder: Path, scenario: Scenario, model: Classifier, config:
 
 
 def load_supervised(folder: Path | str | None, scenario: Scenario) -> Classifier:
-    """Load the classifier of the bank in ``folder`` (None: the shipped one), checking scenario and hash."""
-    folder = shipped_bank(scenario.name) if folder is None else Path(folder)
+    """Load the classifier of the bank in ``folder`` (a path or an fsspec URL; None: the shipped one),
+    checking scenario and hash."""
+    folder = shipped_bank(scenario.name) if folder is None else location(folder)
     meta, tensors, meta_path, weights = read_model_files(
         folder, WEIGHTS_FILE, META_FILE, scenario, ("config",),
         "this bank has no supervised baseline (train it with `percept train`)")
@@ -212,8 +215,9 @@ def train_supervised_bank(folder: Path, scenario: Scenario, progress=None) -> Pa
 def make_supervised(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None, **_) -> SupervisedMethod:
     """Factory of method ``supervised`` (η plays no part)."""
     method = SupervisedMethod(scenario, load_supervised(bank, scenario))
-    folder = shipped_bank(scenario.name) if bank is None else Path(bank)
-    method.provenance = {"bank": str(folder), "bank_sha256": file_sha256(folder / WEIGHTS_FILE)}
+    folder = shipped_bank(scenario.name) if bank is None else location(bank)
+    method.provenance = {"bank": str(folder),
+                         "bank_sha256": hashlib.sha256(read_bytes(join(folder, WEIGHTS_FILE))).hexdigest()}
     return method
 
 

@@ -34,6 +34,7 @@ from mcap.writer import CompressionType, Writer
 from . import topics
 from ._version import __version__
 from .scenario import ACTION_NAMES, Scenario, ScenarioError, ScenarioWarning, decode_text, parse_scenario
+from .storage import find, is_dir, is_file, is_url, location, read_bytes
 
 
 class RecordingError(ValueError):
@@ -191,7 +192,7 @@ class Episode:
     record (with its byte offset) where reading stopped; the episode holds every step before it.
     """
 
-    path: Path
+    path: Path | str  # a str for a URL (see recorder.storage)
     scenario: Scenario
     observations: np.ndarray
     actions: np.ndarray | None
@@ -343,12 +344,11 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
     a corrupt record). Raises :class:`RecordingError`, naming the file, for a file that is not MCAP,
     is cut or corrupt before its first observation, or holds malformed messages.
     """
-    path = Path(path)
+    path = location(path)
     try:
-        with open(path, "rb") as fh:
-            data = fh.read()
+        data = read_bytes(path)
     except OSError as e:
-        raise RecordingError(f"{path}: cannot open ({e.strerror})") from None
+        raise RecordingError(f"{path}: cannot open ({e.strerror or e})") from None
     if not data.startswith(_MAGIC):
         raise RecordingError(f"{path}: not an MCAP file (its first bytes are {data[:8]!r})")
     channels: dict[int, str] = {}
@@ -514,11 +514,19 @@ def _table(path: Path, topic: str, msgs: list[dict], keys: tuple[str, ...]) -> n
     return table.astype(np.int64).reshape(-1, len(keys))
 
 
-def find_recordings(paths: list[str | Path]) -> list[Path]:
-    """Expand files and folders into a sorted list of ``.mcap`` files; a missing path is an error."""
-    found: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
+def find_recordings(paths: list[str | Path]) -> list[Path | str]:
+    """Expand files and folders (paths, or fsspec URLs: :mod:`recorder.storage`) into a sorted list of
+    ``.mcap`` files; a missing path is an error."""
+    found: list[Path | str] = []
+    for p in map(location, paths):
+        if is_url(p):
+            if is_dir(p):
+                found.extend(find(p, ".mcap"))
+            elif is_file(p):
+                found.append(p)
+            else:
+                raise RecordingError(f"{p}: no such file or folder")
+        elif p.is_dir():
             found.extend(sorted(f for f in p.rglob("*.mcap") if f.is_file()))
         elif p.is_file():
             found.append(p)

@@ -213,3 +213,36 @@ def test_streamed_infer_equals_one_batch(tmp_path, rescue_recordings, method):
     # exact: bit for bit; learned: float32 matmuls over other batch compositions round differently
     assert_frame_equal(frames[3], frames[1000], check_exact=method == "exact", abs_tol=1e-6)
     assert R.read_provenance(tmp_path / "b3.parquet")["runs"][0]["recordings"] == 10
+
+
+def test_recordings_and_banks_read_from_fsspec_urls(tiny_recordings, tiny_bank, tmp_path, capsys):
+    """Recordings and a model bank in an fsspec filesystem (``memory://`` here) replay as they do from
+    local paths (the same posteriors, the URLs as recording names); `inspect` reads a URL; a missing
+    URL is a one-line error naming it."""
+    fsspec = pytest.importorskip("fsspec")
+    fs = fsspec.filesystem("memory")
+    try:
+        for p in tiny_recordings:
+            fs.pipe(f"/percept-test/runs/{p.name}", p.read_bytes())
+        for f in tiny_bank.iterdir():
+            if f.is_file():
+                fs.pipe(f"/percept-test/bank/{f.name}", f.read_bytes())
+        for method in ("exact", "learned"):
+            local, remote = tmp_path / f"local-{method}.parquet", tmp_path / f"url-{method}.parquet"
+            assert main(["infer", *map(str, tiny_recordings), "--method", method, "--bank", str(tiny_bank),
+                         "--out", str(local)]) == 0
+            assert main(["infer", "memory://percept-test/runs", "--method", method, "--bank",
+                         "memory://percept-test/bank", "--out", str(remote)]) == 0
+            a, b = (pl.read_parquet(f).with_columns(pl.col(R.RECORDING).str.split("/").list.last())
+                    .sort(R.RECORDING, R.STEP) for f in (local, remote))
+            assert a.height == b.height > 0 and a[R.RECORDING].equals(b[R.RECORDING])
+            assert np.array_equal(np.stack(a["posterior"].to_numpy()), np.stack(b["posterior"].to_numpy())), method
+            assert pl.read_parquet(remote)[R.RECORDING][0].startswith("memory://")
+        capsys.readouterr()
+        assert main(["inspect", f"memory://percept-test/runs/{tiny_recordings[0].name}"]) == 0
+        assert tiny_recordings[0].name in capsys.readouterr().out
+        assert main(["infer", "memory://percept-test/nothing", "--out", str(tmp_path / "x.parquet")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "memory://percept-test/nothing" in err[0], err
+    finally:
+        fs.rm("/percept-test", recursive=True)

@@ -139,3 +139,85 @@ def test_a_killed_worker_is_retried_and_the_result_is_complete(cluster, tiny_rec
     sharded = _posteriors(tmp_path / "parts")
     assert sharded.height == local.height
     assert np.abs(np.stack(sharded["posterior"].to_numpy()) - np.stack(local["posterior"].to_numpy())).max() < 1e-9
+
+
+def flaky_train_group(group, *, marker_dir: str):
+    """Group 1's first attempt kills its worker right after a checkpoint of its third DRQN iteration."""
+    from cluster.jobs import train_group
+    from inference.training import CHECKPOINT_FILE, pipeline
+
+    index = group[3]
+    marker = Path(marker_dir) / f"killed-{index}"
+    if index == 1 and not marker.exists():
+        save = pipeline._Run.checkpoint
+
+        def save_then_die(self, force=False):
+            save(self, force)
+            if self.done["drqn"] >= 3 and (self.out / CHECKPOINT_FILE).exists():
+                marker.touch()
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        pipeline._Run.checkpoint = save_then_die
+    return train_group(group)
+
+
+def _same_members(bank_a, bank_b, scenario):
+    import torch
+
+    from inference.bank import load_bank
+
+    one, other = load_bank(bank_a, scenario), load_bank(bank_b, scenario)
+    for name in ("drqn", "predictor", "blind"):
+        a, b = getattr(one, name).state_dict(), getattr(other, name).state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+
+
+def test_train_through_ray_matches_one_local_run(cluster, tiny, tiny_bank, tmp_path):
+    """`percept train --executor ray --groups 2 --seed 1 2`: two banks (separate jobs, their groups all
+    tasks of one map), seed 1's bit-identical to one local run's with that seed, seed 2's another."""
+    import torch
+
+    from inference.bank import load_bank
+
+    scenario_file = tmp_path / "tiny.toml"
+    scenario_file.write_text(TINY)
+    assert main(["train", "--scenario", str(scenario_file), "--preset", "quick", "--seed", "1", "2", "--out",
+                 str(tmp_path / "banks"), "--executor", "ray", "--groups", "2"]) == 0
+    seed1, seed2 = tmp_path / "banks" / "tiny" / "seed1", tmp_path / "banks" / "tiny" / "seed2"
+    _same_members(tiny_bank, seed1, tiny)
+    assert sorted(p.name for p in (seed1 / "groups").iterdir()) == ["g000", "g001"]
+    assert load_bank(seed2, tiny).meta["seed"] == 2
+    assert not torch.equal(load_bank(seed1, tiny).drqn.q.weight, load_bank(seed2, tiny).drqn.q.weight)
+
+
+def test_a_killed_training_worker_resumes_its_group(cluster, tiny, tmp_path):
+    """A worker killed mid-group is retried, resumes from the group's checkpoint, and the merged bank
+    still equals one local run's; a finished part is kept, not trained again."""
+    from cluster.jobs import train_group
+    from inference.training import preset, train
+    from inference.training.groups import merge_parts, theta_groups
+
+    config = preset("quick", seed=3, drqn={"iterations": 8, "extra_rounds": 0}, predictor={"steps": 4},
+                    blind={"steps": 4}, schedule={"checkpoint_every_s": 0.0})  # a checkpoint every iteration
+    one = train(tiny, tmp_path / "one", config, progress=False)
+    groups = [(tiny, str(tmp_path / "killed"), config, i, g) for i, g in enumerate(theta_groups(tiny.n_theta, 2))]
+    executor = RayExecutor()
+    done = executor.map(flaky_train_group, groups, desc="train", attempts_dir=tmp_path / "attempts",
+                        marker_dir=str(tmp_path))
+    executor.close()
+    assert (tmp_path / "killed-1").exists() and executor.retries == 1
+    _same_members(one, merge_parts(tiny, tmp_path / "killed", [Path(d["part"]) for d in done], config, 0.0), tiny)
+    again = train_group(groups[1])
+    assert again["trained"] is False
+
+
+def test_workers_read_recordings_from_a_url(cluster, tiny_recordings, tmp_path):
+    """`infer --executor ray` on an fsspec URL (``file://`` here: what every worker can reach) gives the
+    local posteriors, the URLs as recording names."""
+    folder = tiny_recordings[0].parent
+    assert main(["infer", str(folder), "--out", str(tmp_path / "local.parquet")]) == 0
+    assert main(["infer", f"file://{folder}", "--out", str(tmp_path / "ray.parquet"), "--executor", "ray",
+                 "--block-size", "5"]) == 0
+    local, remote = _posteriors(tmp_path / "local.parquet"), _posteriors(tmp_path / "ray.parquet")
+    assert remote["recording"][0].startswith("file://") and remote.height == local.height > 0
+    assert np.abs(np.stack(remote["posterior"].to_numpy()) - np.stack(local["posterior"].to_numpy())).max() < 1e-9

@@ -7,6 +7,8 @@
 - :mod:`.explore`: exploration from reward alone (count bonus, restarts from an archive of states).
 - :mod:`.prediction`: the predictors' losses and fit.
 - :mod:`.pipeline`: the phases in order, checkpoints, curves, the final evaluation, the bank.
+- :mod:`.draws`: the random numbers of every step, per member θ.
+- :mod:`.groups`: θ trained in groups apart (on Ray workers) and merged into one bank.
 """
 
 from .config import PRESETS, BlindConfig, DRQNConfig, PredictorConfig, Schedule, TrainConfig, demonstrations, preset

@@ -9,17 +9,23 @@ resumed run makes the same episodes again.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from recorder import Scenario
 from recorder.agents import Agent
 from recorder.rollout import Prefix, simulate
 
+from .draws import MemberDraws
+
 # first episode index of each kind of training data
 PRETRAIN, COLLECT, DEMO, PREDICTOR, BLIND, EVAL, CHECK = (k << 40 for k in range(1, 8))
+ALIGN = 64
+"""elements per member of a sampled batch's per-step tensors are a multiple of this (see :meth:`EpisodeStore.sample`)"""
 CHUNK_EPISODES = 64
 """episodes per θ simulated at once for the predictors' data (the rollout holds ~64 bytes a step)"""
 
@@ -45,12 +51,13 @@ class Episodes:
 
 
 def run_episodes(scenario: Scenario, agent: Agent, n_per_theta: int, first: int, seed: int,
-                 restart: tuple[Episodes, np.ndarray] | None = None) -> Episodes:
-    """Episodes ``first`` .. ``first + n_per_theta - 1`` of every θ by ``agent``, rolled out together.
-    ``restart`` (episodes [Θ, n_per_theta, ...], cut [Θ, n_per_theta]): each episode begins with the
-    first ``cut`` steps of its stored episode (:class:`recorder.rollout.Prefix`)."""
-    n_theta = scenario.n_theta
-    thetas = np.repeat(np.arange(n_theta), n_per_theta)
+                 restart: tuple[Episodes, np.ndarray] | None = None, members: np.ndarray | None = None) -> Episodes:
+    """Episodes ``first`` .. ``first + n_per_theta - 1`` of every θ in ``members`` (default: all) by
+    ``agent``, rolled out together. ``restart`` (episodes [Θ, n_per_theta, ...], cut [Θ, n_per_theta]):
+    each episode begins with the first ``cut`` steps of its stored episode (:class:`recorder.rollout.Prefix`)."""
+    members = np.arange(scenario.n_theta) if members is None else np.asarray(members)
+    n_theta = len(members)
+    thetas = np.repeat(members, n_per_theta)
     prefix = None
     if restart is not None:
         ep, cut = restart
@@ -99,31 +106,41 @@ class EpisodeStore:
         self.ptr = int((self.ptr + n) % self.capacity)
         self.size = min(self.size + n, self.capacity)
 
-    def fill(self, scenario: Scenario, agent: Agent, first: int, seed: int) -> EpisodeStore:
-        """Fill the store with episodes ``first`` .. ``first + capacity - 1`` of every θ, in chunks."""
+    def fill(self, scenario: Scenario, agent: Agent, first: int, seed: int,
+             members: np.ndarray | None = None) -> EpisodeStore:
+        """Fill the store with episodes ``first`` .. ``first + capacity - 1`` of every θ of ``members``
+        (default: all), in chunks."""
         for lo in range(0, self.capacity, CHUNK_EPISODES):
-            self.add(run_episodes(scenario, agent, min(CHUNK_EPISODES, self.capacity - lo), first + lo, seed))
+            self.add(run_episodes(scenario, agent, min(CHUNK_EPISODES, self.capacity - lo), first + lo, seed,
+                                  members=members))
         return self
 
-    def sample(self, n: int, rng: np.random.Generator, states: bool = False,
+    def sample(self, n: int, draws: MemberDraws, states: bool = False,
                n_success: int = 0) -> tuple[torch.Tensor, ...]:
-        """n episodes per θ, cut to the longest of them: (z, actions, rewards, length, terminated), and
-        with ``states`` their true (pos, rescued) [Θ, n, T+1] after them. The first ``n_success`` of
-        each θ are drawn among its terminated episodes, where it has any (success replay)."""
-        idx = rng.integers(0, self.size, (self.z.shape[0], n))
+        """n episodes per θ: (z, actions, rewards, length, terminated), and with ``states`` their true
+        (pos, rescued) [Θ, n, T'+1] after them, padded past the horizon to T'+1 steps with n (T'+1) a
+        multiple of :data:`ALIGN`. The first ``n_success`` of each θ are drawn among its terminated
+        episodes, where it has any (success replay).
+
+        The fixed length makes a member's batch the same whichever members are sampled beside it, and
+        the alignment puts each member's block at the same offset within CPU vector loops (torch
+        computes a tensor's tail past its last full vector by other code, whose exp and tanh round
+        differently): a member's losses and gradients are then bit-identical in any group of θ."""
+        idx = draws.integers(self.size, n)
         if n_success > 0:
             done = self.terminated[:, : self.size].numpy()  # [Θ, size]
-            u = rng.random(done.shape)
+            u = draws.random(self.size)
             pick = np.argsort(-(u + done), axis=1)[:, :n_success]  # random terminated ones first
             idx[:, :n_success] = np.where(np.take_along_axis(done, pick, 1), pick, idx[:, :n_success])
         idx = torch.from_numpy(idx)
         rows = torch.arange(self.z.shape[0])[:, None]
-        length = self.length[rows, idx]
-        t = int(length.max())
-        out = (self.z[rows, idx, : t + 1].long(), self.actions[rows, idx, :t].long(), self.rewards[rows, idx, :t], length,
+        t1 = self.z.shape[-1]
+        pad = -t1 % (ALIGN // math.gcd(n, ALIGN))
+        steps = lambda x: F.pad(x[rows, idx].long(), (0, pad))  # noqa: E731
+        out = (steps(self.z), steps(self.actions), F.pad(self.rewards[rows, idx], (0, pad)), self.length[rows, idx],
                self.terminated[rows, idx])
         if states:
-            out += (self.pos[rows, idx, : t + 1].long(), self.rescued[rows, idx, : t + 1].long())
+            out += (steps(self.pos), steps(self.rescued))
         return out
 
     def take(self, idx: np.ndarray) -> Episodes:

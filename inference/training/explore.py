@@ -22,6 +22,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .draws import MemberDraws
+
 EXPLORATION_PARTS = ("count", "restarts")
 
 
@@ -110,16 +112,20 @@ class Archive:
             kept = getattr(self, name)
             kept[th, st] = torch.from_numpy(getattr(ep, name)[th.numpy(), src]).to(kept.dtype)
 
-    def draw(self, counts: VisitCounts, n_per_theta: int, generator: torch.Generator):
+    def draw(self, counts: VisitCounts, n_per_theta: int, draws: MemberDraws):
         """Restart points [Θ, n]: archived states drawn with weight N(m, s)^(-power) (the frontier of the
-        visit counts). Returns (z, actions, rewards, pos, rescued) rows [Θ, n, ...] and cut [Θ, n]
-        (0 where θ has nothing archived)."""
+        visit counts), by inverse CDF of the members' own uniforms. Returns (z, actions, rewards, pos,
+        rescued) rows [Θ, n, ...] and cut [Θ, n] (0 where θ has nothing archived)."""
         n = self.cut.shape[0]
-        w = torch.where(self.cut > 0, counts.counts.clamp(min=1.0).pow(-self.power), 0.0)
-        empty = w.sum(1, keepdim=True) == 0
-        pick = torch.multinomial(torch.where(empty, 1.0, w), n_per_theta, replacement=True, generator=generator)
+        # numpy's pow is computed alike at every position (torch's vector loops round a tail differently)
+        w = torch.from_numpy(np.where(self.cut.numpy() > 0,
+                                      np.power(counts.counts.double().clamp(min=1.0).numpy(), -self.power), 0.0))
+        cdf = w.cumsum(1)
+        total = cdf[:, -1:]
+        u = torch.from_numpy(draws.random(n_per_theta)) * total
+        pick = torch.searchsorted(cdf, u, right=True).clamp(max=w.shape[1] - 1)
         rows = torch.arange(n)[:, None]
-        cut = torch.where(empty, 0, self.cut[rows, pick].clamp(min=0))
+        cut = torch.where(total == 0, 0, self.cut[rows, pick].clamp(min=0))
         return tuple(getattr(self, k)[rows, pick] for k in ("z", "actions", "rewards", "pos", "rescued")), cut
 
     def state_dict(self) -> dict:

@@ -13,7 +13,9 @@
 
 Episodes come from :func:`recorder.rollout.simulate` with an agent (``drqn`` in its three modes,
 ``planner``, the blind agent). Randomness: each episode by (seed, θ, episode index), each optimiser
-step by (seed, phase, step), so ``resume`` continues a run exactly. Training curves are named rows
+step's draws by (seed, phase, step, θ) (:mod:`.draws`), the initial weights by (seed, θ), and no loss
+couples members, so ``resume`` continues a run exactly and a group of θ trained apart
+(``members``, :mod:`.groups`) gives the very members of the whole run. Training curves are named rows
 per (phase, step, θ) in ``curves.parquet``.
 """
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
 
@@ -30,11 +33,13 @@ import torch
 from recorder import Scenario, make_agent
 from recorder.agents import PlannerAgent
 
-from ..bank import BankError, build_models, read_torch_checkpoint, save_bank
+from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch_checkpoint, save_bank,
+                    write_model_files)
 from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal
 from . import episodes as E
 from .config import TrainConfig, architecture, resolve, resolved_config
+from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts
 from .prediction import PredictorFit, predictor_losses
@@ -42,48 +47,61 @@ from .rl import QLearner
 
 CURVES_FILE = "curves.parquet"
 CHECKPOINT_FILE = "checkpoint.pt"
+PART_FILE = "part.json"  # a part's metadata, beside its weights (see :func:`save_part`)
 PHASES = ("drqn", "predictor", "blind")
 
 
-def _rng(seed: int, *key: int) -> np.random.Generator:
-    return np.random.default_rng(np.random.SeedSequence([seed, *key]))
-
-
-def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True) -> Path:
+def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True,
+          members: Sequence[int] | None = None) -> Path:
     """Train a bank for ``scenario`` into folder ``out`` (weights, bank.json, curves.parquet,
-    checkpoint.pt). ``resume`` continues from ``out``'s checkpoint. Returns ``out``."""
+    checkpoint.pt). ``resume`` continues from ``out``'s checkpoint. ``members``: train only these θ
+    (increasing θ indices) into a *part* of the bank (weights and ``part.json``) for
+    :func:`~inference.training.groups.merge_parts`; each member comes out as in the whole bank.
+    Returns ``out``."""
     with flush_denormal():
-        return _Run(scenario, Path(out), config, progress).run(resume)
+        return _Run(scenario, Path(out), config, progress, members).run(resume)
 
 
 class _Run:
     """The models, optimisers, data and counters of one training run, and its checkpoint."""
 
-    def __init__(self, scenario: Scenario, out: Path, config: TrainConfig, progress: bool):
+    def __init__(self, scenario: Scenario, out: Path, config: TrainConfig, progress: bool,
+                 members: Sequence[int] | None = None):
         config = resolve(scenario, config)
         self.scenario, self.out, self.config, self.progress = scenario, out, config, progress
+        self.members = check_members(scenario, members)
+        self.whole = members is None  # else a part, for merge_parts
+        n = len(self.members)
         self.resolved = resolved_config(scenario, config)
         self.eta = self.resolved["eta"]
         self.arch = architecture(scenario, config)
-        torch.manual_seed(config.seed)
-        self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed)
+        self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed, members=self.members)
         self.target = copy.deepcopy(self.drqn).requires_grad_(False)
         self.learner = QLearner(self.drqn, self.target, config.drqn, scenario.gamma)
         cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
         self.fits = {"predictor": PredictorFit(self.predictor, config.predictor, config.predictor.steps, cells_rc),
                      "blind": PredictorFit(self.blind, config.predictor, config.blind.steps, cells_rc)}
         self.exploration = exploration_parts(config.drqn.exploration)
-        self.replay = EpisodeStore(scenario.n_theta, config.drqn.replay_episodes, scenario.horizon,
-                                   states=bool(self.exploration))
-        self.counts = VisitCounts(scenario.n_theta, scenario.world.n_masks, scenario.world.n_free)
+        self.replay = EpisodeStore(n, config.drqn.replay_episodes, scenario.horizon, states=bool(self.exploration))
+        self.counts = VisitCounts(n, scenario.world.n_masks, scenario.world.n_free)
         self.max_cut = int(0.75 * scenario.horizon)  # a restart leaves at least a quarter of the horizon to explore
-        self.archive = Archive(scenario.n_theta, scenario.world.n_masks, scenario.world.n_free,
+        self.archive = Archive(n, scenario.world.n_masks, scenario.world.n_free,
                                scenario.horizon if "restarts" in self.exploration else 0, config.drqn.restart_power)
         self.curves: dict[str, dict[str, list]] = {phase: {} for phase in PHASES}
         self.done = {phase: 0 for phase in PHASES}  # iterations / steps finished per phase
         self.elapsed0 = 0.0
         self.best: dict | None = None  # during the per-θ check: the best version of every member so far
         self.t_start = self.last_ckpt = time.perf_counter()
+
+    def draws(self, *key: int) -> MemberDraws:
+        """The random numbers of one step (``key``: phase, step), per member (see :mod:`.draws`)."""
+        return MemberDraws(self.config.seed, key, self.members)
+
+    def episodes(self, agent, n_per_theta: int, first: int, restart=None) -> Episodes:
+        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, self.members)
+
+    def drqn_agent(self, **options) -> DrqnAgent:
+        return DrqnAgent(self.scenario, model=self.drqn, members=self.members, **options)
 
     # ------------------------------------------------------------------------------- checkpoint
 
@@ -97,6 +115,9 @@ class _Run:
         if ck.get("config") != self.resolved:
             raise BankError(f"{path}: field 'config' differs from this run's config; resume with the same "
                             f"--preset and --seed")
+        if [int(t) for t in ck.get("members", range(self.scenario.n_theta))] != self.members.tolist():
+            raise BankError(f"{path}: field 'members' differs from this run's configurations; resume with the same "
+                            f"--groups")
         for name, module in self._modules().items():
             module.load_state_dict(ck[name])
         self.replay.load_state_dict(ck["replay"])
@@ -119,13 +140,14 @@ class _Run:
             return
         tmp = self.out / (CHECKPOINT_FILE + ".tmp")
         torch.save({"scenario_sha256": self.scenario.sha256, "config": self.resolved, "done": dict(self.done),
+                    "members": torch.as_tensor(self.members),
                     "elapsed_s": self.elapsed(), "replay": self.replay.state_dict(),
                     "curves": {phase: {k: torch.as_tensor(np.stack(v)) for k, v in cols.items()}
                                for phase, cols in self.curves.items()},
                     **({"best": self.best} if self.best is not None else {}),
                     **{name: module.state_dict() for name, module in self._modules().items()}}, tmp)
         tmp.replace(self.out / CHECKPOINT_FILE)
-        write_curves(self.out / CURVES_FILE, self.curves)
+        write_curves(self.out / CURVES_FILE, self.curves, self.members)
         self.last_ckpt = time.perf_counter()
 
     def log(self, phase: str, **row) -> None:
@@ -140,26 +162,29 @@ class _Run:
         if resume:
             self._load()
         self.train_drqn()
-        data = EpisodeStore(self.scenario.n_theta, self.config.predictor.episodes, self.scenario.horizon)
-        data.fill(self.scenario, DrqnAgent(self.scenario, self.eta, model=self.drqn), E.PREDICTOR, self.config.seed)
+        data = EpisodeStore(len(self.members), self.config.predictor.episodes, self.scenario.horizon)
+        data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
         self.fit("predictor", data, key=3)
         blind_cfg = self.config.blind
         options = {"epsilon": blind_cfg.explorer_epsilon} if blind_cfg.agent == "explorer" else {}
-        blind_data = EpisodeStore(self.scenario.n_theta, blind_cfg.episodes, self.scenario.horizon)
+        blind_data = EpisodeStore(len(self.members), blind_cfg.episodes, self.scenario.horizon)
         blind_data.fill(self.scenario, make_agent(blind_cfg.agent, self.scenario, self.eta, **options), E.BLIND,
-                        self.config.seed)
+                        self.config.seed, self.members)
         self.fit("blind", blind_data, key=6)
-        metrics = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed)
-        metrics["short_thetas"] = [int(t) for t in np.flatnonzero(np.array(metrics["greedy_return_ratio"])
-                                                                  < self.config.drqn.min_return_ratio)]
+        per_theta = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed,
+                             members=self.members, per_theta_only=True)
         with torch.no_grad():
             for name, d in (("predictor", data), ("blind", blind_data)):
                 fit = self.fits[name]
-                ce, mse, bce = predictor_losses(fit.model, d.sample(64, _rng(self.config.seed, 5)), fit.cells_rc)
-                metrics |= {f"{name}_ce": float(ce.mean()), f"{name}_mse": float(mse.mean()),
-                            f"{name}_end_bce": float(bce.mean())}
-        metrics["train_time_s"] = self.elapsed()
+                ce, mse, bce = predictor_losses(fit.model, d.sample(64, self.draws(5)), fit.cells_rc)
+                per_theta |= {f"{name}_ce": ce.double().numpy(), f"{name}_mse": mse.double().numpy(),
+                              f"{name}_end_bce": bce.double().numpy()}
         self.checkpoint(force=True)
+        if not self.whole:
+            save_part(self.out, self.scenario, self.members, (self.drqn, self.predictor, self.blind),
+                      train_config=self.resolved, per_theta=per_theta, train_time_s=self.elapsed())
+            return self.out
+        metrics = summarise(per_theta, self.members, self.config.drqn.min_return_ratio) | {"train_time_s": self.elapsed()}
         save_bank(self.out, self.scenario, self.drqn, self.predictor, self.blind, eta=self.eta, xi=self.config.xi,
                   likelihood=self.config.likelihood, architecture=self.arch, train_config=self.resolved,
                   seed=self.config.seed, metrics=metrics)
@@ -178,11 +203,11 @@ class _Run:
         self.drqn.train()
         planner = PlannerAgent(scenario, self.eta)
         if self.done["drqn"] == 0 and cfg.pretrain_steps > 0 and cfg.pretrain_episodes > 0:
-            self.replay.add(run_episodes(scenario, planner, cfg.pretrain_episodes, E.PRETRAIN, seed))
-            rng = _rng(seed, 0)
+            self.replay.add(self.episodes(planner, cfg.pretrain_episodes, E.PRETRAIN))
+            draws = self.draws(0)
             with self._bar(cfg.pretrain_steps, 0, "drqn seed", "step") as bar:
                 for _ in range(cfg.pretrain_steps):
-                    self.learner.step(self.replay, rng)
+                    self.learner.step(self.replay, draws)
                     bar.update(1)
         self._iterate(0, cfg.iterations)
         self._fill_shortfall()
@@ -196,24 +221,22 @@ class _Run:
         label = "drqn" if origin == 0 else "drqn extra"
         with self._bar(length, max(0, self.done["drqn"] - origin), label, "it") as bar:
             for it in range(max(origin, self.done["drqn"]), origin + length):
-                rng = _rng(seed, 1, it)
+                draws = self.draws(1, it)
                 at = it - origin  # position in the schedules
                 eps = cfg.epsilon(at, length)
-                agent = DrqnAgent(scenario, model=self.drqn, mode="epsilon", epsilon=eps)
-                restart = self._restarts(at, length, rng)
-                episodes = run_episodes(scenario, agent, cfg.collect_episodes, E.COLLECT + it * cfg.collect_episodes,
-                                        seed, restart)
+                agent = self.drqn_agent(mode="epsilon", epsilon=eps)
+                restart = self._restarts(at, length, draws)
+                episodes = self.episodes(agent, cfg.collect_episodes, E.COLLECT + it * cfg.collect_episodes, restart)
                 self.replay.add(episodes)
                 self.counts.add(episodes.pos, episodes.rescued, episodes.length,
                                 None if restart is None else restart[1] + 1)  # the replayed prefix is counted once
                 if "restarts" in self.exploration:
                     self.archive.add(episodes, self.max_cut)
                 if cfg.demo_episodes:
-                    self.replay.add(run_episodes(scenario, planner, cfg.demo_episodes,
-                                                 E.DEMO + it * cfg.demo_episodes, seed))
+                    self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes))
                 beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
                 bonus = partial(self.counts.bonus, scale=beta, episodic=cfg.bonus_episodic) if beta > 0 else None
-                losses = np.mean([self.learner.step(self.replay, rng, bonus) for _ in range(cfg.grad_steps)], axis=0)
+                losses = np.mean([self.learner.step(self.replay, draws, bonus) for _ in range(cfg.grad_steps)], axis=0)
                 ret = episodes.returns().mean(1)
                 self.log("drqn", step=it, episode_return=ret, td_loss=losses, epsilon=eps)
                 self.done["drqn"] = it + 1
@@ -225,18 +248,19 @@ class _Run:
         """The per-θ check: θ whose greedy DRQN earns less than ``min_return_ratio`` of the planner's
         return get more training, in up to ``extra_rounds`` rounds of ``extra_frac · iterations``
         iterations (the exploration schedules start over in each); every θ keeps the best of its
-        versions by that ratio. The planner serves only as the yardstick."""
+        versions by that ratio, and a θ that has met it keeps the version that did (so a θ's result does
+        not depend on which other θ train beside it). The planner serves only as the yardstick."""
         cfg = self.config.drqn
         n_extra = max(1, round(cfg.extra_frac * cfg.iterations))
         ratio = self._greedy_ratio()
-        best = self.best if self.best is not None else {"ratio": ratio, **self._members()}
+        best = self.best if self.best is not None else {"ratio": ratio, **self._snapshot()}
         for r in range(cfg.extra_rounds):
             if (best["ratio"] >= cfg.min_return_ratio).all():
                 break
             self.best = best  # checkpointed with the round, so a resumed round compares against it
             self._iterate(cfg.iterations + r * n_extra, n_extra)
-            ratio, now = self._greedy_ratio(), self._members()
-            better = ratio > best["ratio"]
+            ratio, now = self._greedy_ratio(), self._snapshot()
+            better = (best["ratio"] < cfg.min_return_ratio) & (ratio > best["ratio"])
             best = {"ratio": torch.where(better, ratio, best["ratio"]),
                     **{k: {n: torch.where(better.view(-1, *[1] * (v.dim() - 1)), now[k][n], v)
                            for n, v in best[k].items()} for k in ("drqn", "target")}}
@@ -244,17 +268,17 @@ class _Run:
         self.target.load_state_dict(best["target"])
         self.best = None
 
-    def _members(self) -> dict:
+    def _snapshot(self) -> dict:
         return {"drqn": {n: v.detach().clone() for n, v in self.drqn.state_dict().items()},
                 "target": {n: v.detach().clone() for n, v in self.target.state_dict().items()}}
 
     def _greedy_ratio(self) -> torch.Tensor:
         """Greedy DRQN / planner return per θ [Θ] on the check's own episodes."""
         m = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed,
-                     first=E.CHECK)
-        return torch.tensor(m["greedy_return_ratio"])
+                     first=E.CHECK, members=self.members, per_theta_only=True)
+        return torch.from_numpy(m["greedy_return_ratio"])
 
-    def _restarts(self, at: int, length: int, rng: np.random.Generator):
+    def _restarts(self, at: int, length: int, draws: MemberDraws):
         """Restart points of this iteration's episodes (``restarts``): with the annealed share, an episode
         begins with an archived episode's first k steps, the state drawn by N^(-restart_power) (the
         frontier of the visit counts); else None."""
@@ -262,11 +286,10 @@ class _Run:
         share = anneal(cfg.restart_share, at, length, cfg.restart_anneal_frac) if "restarts" in self.exploration else 0
         if share <= 0:
             return None
-        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        rows, cut = self.archive.draw(self.counts, cfg.collect_episodes, generator)
+        rows, cut = self.archive.draw(self.counts, cfg.collect_episodes, draws)
         z, actions, rewards, pos, rescued = (x.numpy().astype(np.float32 if x.is_floating_point() else np.int64)
                                              for x in rows)
-        cut = np.where(rng.random(cut.shape) < share, cut.numpy(), 0)
+        cut = np.where(draws.random(cfg.collect_episodes) < share, cut.numpy(), 0)
         return Episodes(z=z, actions=actions, rewards=rewards, length=cut, terminated=np.zeros(cut.shape, bool),
                         pos=pos, rescued=rescued), cut
 
@@ -275,7 +298,7 @@ class _Run:
         fit = self.fits[phase]
         with self._bar(fit.steps, self.done[phase], phase, "step") as bar:
             for step in range(self.done[phase], fit.steps):
-                losses = fit.step(data, step, _rng(self.config.seed, key, step))
+                losses = fit.step(data, step, self.draws(key, step))
                 self.log(phase, step=step, **losses)
                 self.done[phase] = step + 1
                 bar.update(1)
@@ -285,24 +308,66 @@ class _Run:
         fit.model.eval().requires_grad_(False)
 
 
-def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed: int, first: int = E.EVAL) -> dict:
-    """Mean return per θ of the greedy DRQN and of the planner (Boltzmann η) over the same
-    ``n_per_theta`` episodes (seeds, from index ``first``) each; their ratio. The planner serves only
-    as the yardstick."""
-    greedy = run_episodes(scenario, DrqnAgent(scenario, model=drqn, mode="greedy"), n_per_theta, first, seed)
-    planner = run_episodes(scenario, PlannerAgent(scenario, eta), n_per_theta, first, seed)
-    g, p = greedy.returns().mean(1), planner.returns().mean(1)
-    ratio = g / np.where(np.abs(p) > 1e-9, p, 1e-9)
-    return {"greedy_return": g.round(3).tolist(), "planner_return": p.round(3).tolist(),
-            "greedy_return_ratio": ratio.round(4).tolist(), "greedy_return_ratio_min": float(ratio.min()),
-            "greedy_return_ratio_mean": float(ratio.mean()),
-            "greedy_terminated": float(greedy.terminated.mean()),
-            "greedy_terminated_per_theta": greedy.terminated.mean(1).round(4).tolist()}
+def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed: int, first: int = E.EVAL,
+             members: Sequence[int] | None = None, per_theta_only: bool = False) -> dict:
+    """Mean return per θ of the greedy DRQN (members ``members``, default all θ) and of the planner
+    (Boltzmann η) over the same ``n_per_theta`` episodes (seeds, from index ``first``) each; their
+    ratio; as arrays [Θ] (``per_theta_only``) or summarised (:func:`summarise`). The planner serves
+    only as the yardstick."""
+    members = check_members(scenario, members)
+    greedy = run_episodes(scenario, DrqnAgent(scenario, model=drqn, mode="greedy", members=members), n_per_theta,
+                          first, seed, members=members)
+    planner = run_episodes(scenario, PlannerAgent(scenario, eta), n_per_theta, first, seed, members=members)
+    g, p = greedy.returns().mean(1, dtype=np.float64), planner.returns().mean(1, dtype=np.float64)
+    ratio = (g / np.where(np.abs(p) > 1e-9, p, 1e-9)).round(4)
+    per_theta = {"greedy_return": g, "planner_return": p, "greedy_return_ratio": ratio,
+                 "greedy_terminated": greedy.terminated.mean(1)}
+    return per_theta if per_theta_only else summarise(per_theta, members)
 
 
-def write_curves(path: Path, curves: dict[str, dict[str, list]]) -> None:
+def summarise(per_theta: dict[str, np.ndarray], members: np.ndarray, min_return_ratio: float | None = None) -> dict:
+    """A bank's metrics from per-θ figures (of :func:`evaluate` and the predictors' losses), θ in
+    ``members`` order: the per-θ lists, their summaries, and the θ still short of ``min_return_ratio``."""
+    ratio = np.asarray(per_theta["greedy_return_ratio"])
+    out = {"greedy_return": np.round(per_theta["greedy_return"], 3).tolist(),
+           "planner_return": np.round(per_theta["planner_return"], 3).tolist(),
+           "greedy_return_ratio": ratio.tolist(), "greedy_return_ratio_min": float(ratio.min()),
+           "greedy_return_ratio_mean": float(ratio.mean()),
+           "greedy_terminated": float(np.mean(per_theta["greedy_terminated"])),
+           "greedy_terminated_per_theta": np.round(per_theta["greedy_terminated"], 4).tolist()}
+    if min_return_ratio is not None:
+        out["short_thetas"] = [int(members[i]) for i in np.flatnonzero(ratio < min_return_ratio)]
+    for name, v in per_theta.items():
+        if name.startswith(("predictor_", "blind_")):
+            out[name] = float(np.mean(v))
+    return out
+
+
+def save_part(folder: Path, scenario: Scenario, members: np.ndarray, models: tuple, *, train_config: dict,
+              per_theta: dict[str, np.ndarray], train_time_s: float) -> Path:
+    """A part of a bank: the members ``members`` of the three ensembles (``weights.safetensors``, as in
+    a bank) and ``part.json`` (scenario, members, resolved config, per-θ metrics, time), written by the
+    one writer of model files; :func:`inference.training.groups.merge_parts` joins parts into a bank."""
+    tensors = {f"{prefix}{k}": v for prefix, module in ensembles(*models) for k, v in module.state_dict().items()}
+    meta = {"format": 1, "scenario_name": scenario.name, "scenario_sha256": scenario.sha256,
+            "members": [int(t) for t in members], "train_config": train_config, "train_time_s": float(train_time_s),
+            "per_theta": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in per_theta.items()}}
+    return write_model_files(folder, WEIGHTS_FILE, PART_FILE, tensors, meta)
+
+
+def check_members(scenario: Scenario, members: Sequence[int] | None) -> np.ndarray:
+    """``members`` (default: every θ) as a sorted array of distinct θ indices of ``scenario``."""
+    if members is None:
+        return np.arange(scenario.n_theta)
+    m = np.asarray(members, dtype=np.int64)
+    if m.ndim != 1 or not len(m) or (np.diff(m) <= 0).any() or m[0] < 0 or m[-1] >= scenario.n_theta:
+        raise ValueError(f"members must be increasing θ indices in 0..{scenario.n_theta - 1}, got {list(members)[:8]}")
+    return m
+
+
+def write_curves(path: Path, curves: dict[str, dict[str, list]], members: np.ndarray | None = None) -> None:
     """Training curves as parquet: one row per (phase, step, θ), a column per logged name (a scalar
-    logged per step, such as ε, repeats over θ)."""
+    logged per step, such as ε, repeats over θ); ``members``: the θ of the per-θ columns (default 0..)."""
     import polars as pl
 
     frames = []
@@ -312,8 +377,9 @@ def write_curves(path: Path, curves: dict[str, dict[str, list]]) -> None:
         arrays = {k: np.stack(v) for k, v in cols.items()}
         n_theta = max(a.shape[1] for a in arrays.values() if a.ndim == 2)
         n = len(arrays["step"])
+        thetas = np.arange(n_theta) if members is None else np.asarray(members, dtype=np.int64)
         data = {"phase": phase, "step": np.repeat(arrays.pop("step").astype(np.int64), n_theta),
-                "theta": np.tile(np.arange(n_theta), n)}
+                "theta": np.tile(thetas, n)}
         for k, a in arrays.items():
             data[k] = (a if a.ndim == 2 else np.repeat(a[:, None], n_theta, axis=1)).reshape(-1)
         frames.append(pl.DataFrame(data))

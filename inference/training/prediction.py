@@ -12,6 +12,7 @@ import torch.nn.functional as F
 
 from ..models import NO_ACTION, Predictor
 from .config import PredictorConfig
+from .draws import MemberDraws
 from .episodes import EpisodeStore
 
 
@@ -43,11 +44,11 @@ class PredictorFit:
         self.model, self.config, self.steps, self.cells_rc = model, config, steps, cells_rc
         self.opt = torch.optim.Adam(model.parameters(), lr=config.lr)
 
-    def step(self, data: EpisodeStore, step: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def step(self, data: EpisodeStore, step: int, draws: MemberDraws) -> dict[str, np.ndarray]:
         """One step; returns the losses per θ by name."""
         for g in self.opt.param_groups:
             g["lr"] = float(self.config.lr * 0.5 * (1 + np.cos(np.pi * step / self.steps)))
-        ce, mse, bce = predictor_losses(self.model, data.sample(self.config.batch, rng), self.cells_rc)
+        ce, mse, bce = predictor_losses(self.model, data.sample(self.config.batch, draws), self.cells_rc)
         self.opt.zero_grad(set_to_none=True)
         (ce + self.config.paper_weight * mse + bce).sum().backward()
         self.opt.step()

@@ -13,8 +13,8 @@ HELP = "infer the posterior over configurations from recordings"
 
 @dataclass(frozen=True)
 class Config(ExecutorOptions):
-    recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
-    """recording files and folders (searched for *.mcap)"""
+    recordings: list[str] = field(default_factory=list, metadata={"positional": True})
+    """recording files and folders (searched for *.mcap): paths, or fsspec URLs such as s3://bucket/runs"""
     method: str = "exact"
     """posterior method: exact or exact-blind (the exact filter with behaviour modelled or ignored), or with a
     model bank learned, trajectory (behaviour-blind baseline), trajectory-pi (ablation), supervised"""
@@ -33,8 +33,8 @@ class Config(ExecutorOptions):
     """condition on the recorded actions instead of marginalising the unobserved action"""
     prior: str | None = None
     """prior over θ: comma-separated weights, or a path to a JSON list (default: uniform)"""
-    bank: Path | None = None
-    """model bank folder for learned methods (default: the bank shipped for the scenario)"""
+    bank: str | None = None
+    """model bank folder for learned methods, a path or an fsspec URL (default: the bank shipped for the scenario)"""
     likelihood: str | None = None
     """prediction-model likelihood of learned methods: categorical or paper (default: the bank's)"""
     fill_to_horizon: bool = False
@@ -116,7 +116,7 @@ def run(config: Config) -> int:
     options = {"bank": config.bank, "behaviour": config.behaviour}
     if config.likelihood is not None:
         options["likelihood"] = config.likelihood
-    names = [p.stem for p in inputs]
+    names = [Path(p).stem for p in inputs]
     replayed = describe_sources(config.recordings, len(inputs))
     rec = None
     n_traces, last_p = 0, []
@@ -167,6 +167,7 @@ def _run_sharded(config: Config, inputs: list[Path]) -> int:
     from analysis.results import ResultsWriter, missing_folders, remove_empty
     from cluster.jobs import infer_sharded
     from recorder.provenance import resolved
+    from recorder.storage import absolute
 
     from .._io import check_not_an_input, check_output_file, check_output_folder
     from ..cli import CommandError
@@ -188,7 +189,7 @@ def _run_sharded(config: Config, inputs: list[Path]) -> int:
         if any(config.out.glob("part-*.parquet")):
             raise CommandError(f"--out {config.out}: already holds results parts; choose an empty folder")
     # workers may run in another directory (a cluster's nodes): every path goes out resolved
-    options = {"bank": None if config.bank is None else str(config.bank.resolve()), "behaviour": config.behaviour}
+    options = {"bank": None if config.bank is None else absolute(config.bank), "behaviour": config.behaviour}
     if config.likelihood is not None:
         options["likelihood"] = config.likelihood
     out = config.out.resolve()

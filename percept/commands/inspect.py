@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 HELP = "summarise a recording"
 
 
 @dataclass(frozen=True)
 class Config:
-    file: list[Path] = field(default_factory=list, metadata={"positional": True})
-    """recording(s) to describe"""
+    file: list[str] = field(default_factory=list, metadata={"positional": True})
+    """recording(s) to describe: paths or fsspec URLs"""
 
     def __post_init__(self):
         if not self.file:

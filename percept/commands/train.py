@@ -1,23 +1,28 @@
 """Train a model bank: the DRQN behaviour models and LSTM observation predictors of every
 configuration θ of a scenario, as one batched ensemble (the paper's section IV), then the
-``supervised`` baseline's classifier on trajectories of the bank's own behaviour models."""
+``supervised`` baseline's classifier on trajectories of the bank's own behaviour models. Several
+scenarios or seeds are separate jobs, one bank each; any job's configurations can be trained in
+groups on an executor and merged (the same bank)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .._io import ExecutorOptions
+
 HELP = "train the learned method's model bank (DRQN + LSTM predictor per configuration)"
 
 
 @dataclass(frozen=True)
-class Config:
-    scenario: str = "rescue"
-    """shipped scenario name or path to a scenario TOML file"""
+class Config(ExecutorOptions):
+    scenario: list[str] = field(default_factory=lambda: ["rescue"])
+    """shipped scenario name or path to a scenario TOML file; several: one bank each (separate jobs)"""
     out: Path = Path("models/rescue")
-    """bank folder to write (weights.safetensors, bank.json, curves.parquet, checkpoint.pt)"""
-    seed: int = 0
-    """seed of initialisation, exploration and the predictor's training data"""
+    """bank folder to write (weights.safetensors, bank.json, curves.parquet, checkpoint.pt); with several scenarios
+    or seeds, the banks go to OUT/<scenario>/seed<k>"""
+    seed: list[int] = field(default_factory=lambda: [0])
+    """seed of initialisation, exploration and the predictor's training data; several: one bank each"""
     preset: str = field(default="full", metadata={"choices": ("quick", "full")})
     """training budget: quick (tests) or full; the DRQN's iterations are derived from the scenario in both"""
     demos: int | None = None
@@ -27,12 +32,32 @@ class Config:
     """continue an interrupted run from the checkpoint in --out"""
     rrd: Path | None = None
     """also write the training curves (return, TD loss, predictor losses per θ) to this rerun .rrd file"""
+    groups: int = 0
+    """train each bank's configurations in this many groups apart (one task each with --executor ray; one after
+    another locally, which bounds memory) and merge them into one bank: its members are those of one run with the
+    same seed. 0: one group locally, one per CPU of the Ray cluster"""
 
     def __post_init__(self):
-        if self.seed < 0:
-            raise ValueError(f"--seed must be a non-negative integer, got {self.seed}")
+        if not self.scenario or not self.seed:
+            raise ValueError("--scenario and --seed need at least one value")
+        for seed in self.seed:
+            if seed < 0:
+                raise ValueError(f"--seed must be a non-negative integer, got {seed}")
+        if len(set(self.seed)) != len(self.seed):
+            raise ValueError(f"--seed lists a seed twice: {self.seed}")
         if self.demos is not None and self.demos < 0:
             raise ValueError(f"--demos must be a non-negative integer, got {self.demos}")
+        if self.groups < 0:
+            raise ValueError(f"--groups must be a non-negative integer, got {self.groups}")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One bank to train: its scenario, folder and config."""
+
+    scenario: object
+    out: Path
+    config: object
 
 
 def run(config: Config) -> int:
@@ -42,38 +67,54 @@ def run(config: Config) -> int:
 
     from inference.bank import BankError, META_FILE
     from inference.supervised import is_trained_for, supervised_epochs, train_supervised_bank
-    from inference.training import demonstrations, preset, train
+    from inference.training import demonstrations, preset
     from recorder import load_scenario
 
     from ..cli import CommandError
 
     from .._io import check_output_file, check_output_folder
 
-    scenario = load_scenario(config.scenario)
+    scenarios = [load_scenario(s) for s in config.scenario]
+    if len({s.name for s in scenarios}) != len(scenarios):
+        raise CommandError(f"--scenario names one scenario twice: {', '.join(s.name for s in scenarios)}")
     check_output_folder(config.out, "--out")
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd")
+        if len(scenarios) * len(config.seed) > 1:
+            raise CommandError("--rrd writes one bank's curves: train one scenario and seed with it")
     overrides = {} if config.demos is None else {"drqn": demonstrations(config.demos)}
-    train_config = preset(config.preset, seed=config.seed, **overrides)
-    _check_memory(scenario, train_config, CommandError)
+    several = len(scenarios) * len(config.seed) > 1
+    jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
+                preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
     try:
-        out = train(scenario, config.out, train_config, resume=config.resume)
+        banks = _train(config, jobs)
     except BankError as e:
         raise CommandError(str(e)) from None
-    # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget)
-    if not (config.resume and is_trained_for(out)):
-        epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"])
-        with tqdm(total=epochs, desc=f"supervised {scenario.name}", unit="epoch") as bar:
-            train_supervised_bank(out, scenario, progress=bar.update)
-    if config.rrd is not None:
-        from analysis.curves import write_curves_rrd
+    for job, out in zip(jobs, banks, strict=True):
+        # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget)
+        if not (config.resume and is_trained_for(out)):
+            epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"])
+            with tqdm(total=epochs, desc=f"supervised {job.scenario.name}", unit="epoch") as bar:
+                train_supervised_bank(out, job.scenario, progress=bar.update)
+        if config.rrd is not None:
+            from analysis.curves import write_curves_rrd
 
-        print(f"wrote training curves to {write_curves_rrd(out, config.rrd)} (open with: rerun {config.rrd})")
+            print(f"wrote training curves to {write_curves_rrd(out, config.rrd)} (open with: rerun {config.rrd})")
+        _summary(job, out, config.preset)
+    return 0
+
+
+def _summary(job: Job, out: Path, preset: str) -> None:
+    import json
+
+    from inference.bank import META_FILE
+
+    scenario, train_config = job.scenario, job.config
     metrics = json.loads((out / META_FILE).read_text())["metrics"]
     n_demos = train_config.drqn.demo_episodes
     demos = f"{n_demos} planner demonstrations per θ per iteration" if n_demos else "no demonstrations"
-    print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {config.preset}, "
-          f"{demos}) to {out}/ "
+    print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {preset}, seed "
+          f"{train_config.seed}, {demos}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
     short = metrics["short_thetas"]
@@ -82,25 +123,59 @@ def run(config: Config) -> int:
         print(f"{len(short)} configuration(s) whose greedy DRQN stays below {train_config.drqn.min_return_ratio:g} of "
               f"the planner's return after the extra training: "
               + "; ".join(f"θ {t} ({lab})" for t, lab in zip(short, labels, strict=True)))
-    return 0
 
 
-def _check_memory(scenario, train_config, error) -> None:
+def _train(config: Config, jobs: list[Job]) -> list[Path]:
+    """Every job's bank: one job of one group locally in this process, else every job's θ groups as
+    tasks of the executor (merged per job; the same members), with the memory check for the largest
+    group; the executor's retries printed."""
+    from inference.training import train
+    from inference.training.groups import theta_groups
+
+    from ..cli import CommandError
+
+    if len(jobs) == 1 and config.groups <= 1 and config.executor == "local":
+        job = jobs[0]
+        _check_memory(job.scenario, job.config, job.scenario.n_theta, CommandError)
+        return [train(job.scenario, job.out, job.config, resume=config.resume)]
+    import tempfile
+
+    from cluster.jobs import train_sharded
+
+    executor = config.make_executor()
+    try:
+        n_groups = config.groups or executor.parallelism
+        for job in jobs:
+            largest = max(map(len, theta_groups(job.scenario.n_theta, n_groups)))
+            _check_memory(job.scenario, job.config, largest, CommandError)
+        config.out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".percept-attempts-", dir=config.out) as marks:
+            banks = train_sharded(executor, [(j.scenario, j.out, j.config) for j in jobs], n_groups,
+                                  resume=config.resume, attempts_dir=Path(marks))
+    finally:
+        executor.close()
+    print(f"{config.executor}: {len(jobs)} bank(s) in groups of configurations ({n_groups} per bank at most), "
+          f"{executor.retries} retried")
+    return banks
+
+
+def _check_memory(scenario, train_config, n_members: int, error) -> None:
     """Refuse, before anything is allocated, a training run whose replay ([Θ, capacity, T+1] int16
     observations and true states, int8 actions, float32 rewards; the restarts' archive likewise) and
     predictor data ([Θ · episodes, T+1] int64 observations and actions, float32 rewards, for the larger
-    of the two predictors) would not fit the scenario memory limit."""
+    of the two predictors) for ``n_members`` configurations at once would not fit the scenario memory limit."""
     from recorder.scenario import MODEL_BYTES_LIMIT
 
     steps = scenario.horizon + 1
-    replay = scenario.n_theta * train_config.drqn.replay_episodes * steps * (2 + 1 + 4 + 4)  # + true state (int16 ×2)
+    replay = n_members * train_config.drqn.replay_episodes * steps * (2 + 1 + 4 + 4)  # + true state (int16 ×2)
     if "restarts" in train_config.drqn.exploration:  # the archive: an episode per (θ, rescued set, cell)
-        replay += scenario.n_theta * scenario.world.n_masks * scenario.world.n_free * steps * (2 + 1 + 4 + 4)
+        replay += n_members * scenario.world.n_masks * scenario.world.n_free * steps * (2 + 1 + 4 + 4)
     episodes = max(train_config.predictor.episodes, train_config.blind.episodes,
                    train_config.schedule.eval_episodes)
-    predictor = scenario.n_theta * episodes * steps * (8 + 8 + 4)
+    predictor = n_members * episodes * steps * (8 + 8 + 4)
     needed = replay + predictor
     if needed > MODEL_BYTES_LIMIT:
-        raise error(f"--preset {train_config.preset}: training {scenario.n_theta} configurations of {scenario.name!r} "
-                    f"with horizon {scenario.horizon} needs about {needed / 2**30:.1f} GiB for its replay and "
-                    f"trajectories, over the limit of {MODEL_BYTES_LIMIT / 2**30:.0f} GiB: shorten episode.horizon")
+        raise error(f"--preset {train_config.preset}: training {n_members} configurations of {scenario.name!r} at "
+                    f"once with horizon {scenario.horizon} needs about {needed / 2**30:.1f} GiB for its replay and "
+                    f"trajectories, over the limit of {MODEL_BYTES_LIMIT / 2**30:.0f} GiB: train in more --groups or "
+                    f"shorten episode.horizon")

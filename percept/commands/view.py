@@ -12,8 +12,8 @@ HELP = "show recordings (maze, positions, actions, rewards) in rerun"
 
 @dataclass(frozen=True)
 class Config:
-    recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
-    """recording files and folders (searched for *.mcap)"""
+    recordings: list[str] = field(default_factory=list, metadata={"positional": True})
+    """recording files and folders (searched for *.mcap): paths or fsspec URLs"""
     rrd: Path | None = None
     """save to this .rrd file instead of opening a viewer"""
     connect: str | None = None
@@ -74,5 +74,6 @@ def run(config: Config) -> int:
 
 def _unique_names(paths: list[Path]) -> list[str]:
     """File stems, with the parent folder prefixed where two stems collide."""
+    paths = [Path(p) for p in paths]  # a URL too: its last components
     stems = [p.stem for p in paths]
     return [f"{p.parent.name}/{p.stem}" if stems.count(p.stem) > 1 else p.stem for p in paths]

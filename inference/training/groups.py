@@ -1,0 +1,87 @@
+"""Training in groups of θ: the configurations split into groups, each trained apart (on its own
+worker, :func:`cluster.jobs.train_sharded`) into a part of the bank, then the parts merged into one
+bank. Every draw and every initial value of member θ depends on (seed, θ) alone
+(:mod:`.draws`, :class:`inference.models.MemberInit`) and no loss couples members, so the merged bank
+holds the very members of a bank trained in one process with the same seed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from recorder import Scenario
+
+from ..bank import WEIGHTS_FILE, BankError, build_models, ensembles, read_model_files, save_bank
+from .config import TrainConfig, architecture, resolve, resolved_config
+from .pipeline import CURVES_FILE, PART_FILE, summarise
+
+GROUPS_DIR = "groups"  # the parts, under the bank folder: groups/g000, groups/g001, ...
+
+
+def theta_groups(n_theta: int, n_groups: int) -> list[list[int]]:
+    """0..n_theta-1 in ``n_groups`` consecutive groups of sizes differing by at most one."""
+    if n_groups < 1:
+        raise ValueError(f"groups must be at least 1, got {n_groups}")
+    return [g.tolist() for g in np.array_split(np.arange(n_theta), min(n_groups, n_theta))]
+
+
+def part_folder(out: Path, index: int) -> Path:
+    return Path(out) / GROUPS_DIR / f"g{index:03d}"
+
+
+def part_is_done(folder: Path, scenario: Scenario, config: TrainConfig, members: list[int]) -> bool:
+    """Whether ``folder`` holds an intact part of exactly these members and config."""
+    try:
+        meta, *_ = _read_part(folder, scenario)
+    except BankError:
+        return False
+    return meta["members"] == list(members) and meta["train_config"] == resolved_config(scenario, config)
+
+
+def _read_part(folder: Path, scenario: Scenario):
+    return read_model_files(folder, WEIGHTS_FILE, PART_FILE, scenario, ("members", "train_config", "per_theta",
+                                                                       "train_time_s"),
+                            f"{folder} is not a finished part of a bank")
+
+
+def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainConfig, wall_s: float) -> Path:
+    """Join the parts ``parts`` (together every θ once, all of ``config``) into the bank ``out``: the
+    members in θ order, the metrics of the whole bank from the parts' per-θ figures, the curves of
+    every part in one file. ``wall_s``: the whole job's time, as ``train_time_s``."""
+    import polars as pl
+
+    config = resolve(scenario, config)
+    expected = resolved_config(scenario, config)
+    metas, tensors = [], []
+    for folder in parts:
+        meta, t, meta_path, _ = _read_part(folder, scenario)
+        if meta["train_config"] != expected:
+            raise BankError(f"{meta_path}: field 'train_config' differs from this run's config")
+        metas.append(meta)
+        tensors.append(t)
+    members = np.concatenate([np.asarray(m["members"], dtype=np.int64) for m in metas])
+    if not np.array_equal(np.sort(members), np.arange(scenario.n_theta)):
+        raise BankError(f"{out}: the parts {', '.join(str(p) for p in parts)} do not hold every θ of "
+                        f"{scenario.name!r} exactly once")
+    order = torch.from_numpy(np.argsort(members, kind="stable"))
+    models = build_models(architecture(scenario, config))
+    for prefix, module in ensembles(*models):
+        module.load_state_dict({k: torch.cat([t[prefix + k] for t in tensors])[order]
+                                for k in module.state_dict()}, strict=True)
+    per_theta = {k: np.concatenate([np.asarray(m["per_theta"][k]) for m in metas])[order.numpy()]
+                 for k in metas[0]["per_theta"]}
+    metrics = summarise(per_theta, np.arange(scenario.n_theta), config.drqn.min_return_ratio)
+    metrics |= {"train_time_s": float(wall_s), "groups": len(parts),
+                "group_train_time_s": [round(float(m["train_time_s"]), 1) for m in metas]}
+    curves = [pl.read_parquet(p / CURVES_FILE) for p in parts if (p / CURVES_FILE).is_file()]
+    if curves:
+        phases = {name: i for i, name in enumerate(("drqn", "predictor", "blind"))}
+        (pl.concat(curves, how="diagonal_relaxed")
+         .sort(pl.col("phase").replace_strict(phases, return_dtype=pl.Int8), "step", "theta")
+         .write_parquet(Path(out) / CURVES_FILE))
+    return save_bank(out, scenario, *models, eta=expected["eta"], xi=config.xi, likelihood=config.likelihood,
+                     architecture=architecture(scenario, config), train_config=expected, seed=config.seed,
+                     metrics=metrics)
