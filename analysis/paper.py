@@ -38,7 +38,7 @@ class PaperExperiment:
     eta_methods: tuple[str, ...]
     grid_methods: tuple[str, ...]
     grid_episodes: int
-    bank: Path | None = None
+    bank: str | None = None
     executor: str = "local"
     address: str | None = None
 
@@ -99,11 +99,12 @@ def run_paper(exp: PaperExperiment, progress=print) -> Path:
     """Run the experiment (its record and infer stages on ``exp.executor``); returns the report's path."""
     from cluster import make_executor
     from recorder.provenance import resolved
+    from recorder.storage import absolute
 
     import tempfile
 
     config = resolved(exp)
-    bank = None if exp.bank is None else Path(exp.bank).resolve()
+    bank = None if exp.bank is None else absolute(exp.bank)
     executor = make_executor(exp.executor, exp.address, quiet=True)
     Path(exp.out).mkdir(parents=True, exist_ok=True)
     try:

@@ -120,20 +120,32 @@ def train_group(group: tuple[Scenario, str, Any, int, list[int]]) -> dict[str, A
     return {"part": str(folder), "trained": True}
 
 
-def train_sharded(executor, jobs: list[tuple[Scenario, Path, Any]], n_groups: int, *, resume: bool = False,
-                  attempts_dir: Path | None = None) -> list[Path]:
-    """The banks of ``jobs`` (scenario, folder, config), each in ``n_groups`` groups of θ, all as tasks of
-    one map on ``executor`` (:func:`train_group`), then each merged into its folder: the members of one
-    run with that config. Without ``resume`` the parts of an earlier run are removed first."""
-    from inference.training.groups import GROUPS_DIR, merge_parts, theta_groups
+def train_sharded(executor, jobs: list[tuple[Scenario, Path, Any]], n_groups: int | None = None, *,
+                  resume: bool = False, attempts_dir: Path | None = None) -> list[Path]:
+    """The banks of ``jobs`` (scenario, folder, config), each in ``n_groups`` groups of θ (None: as the
+    run being resumed had them, else one per task the executor runs at once), all as tasks of one map on
+    ``executor`` (:func:`train_group`), then each merged into its folder: the members of one run with
+    that config. Without ``resume`` the parts of an earlier run are removed first."""
+    from inference.bank import BankError
+    from inference.training.groups import (GROUPS_DIR, GROUPS_FILE, check_groupable, merge_parts, record_groups,
+                                           recorded_groups, theta_groups)
 
     t0 = time.perf_counter()
     shards = []
     for scenario, out, config in jobs:
+        check_groupable(config)
         out = Path(out).resolve()
         if not resume:
             shutil.rmtree(out / GROUPS_DIR, ignore_errors=True)
-        shards += [(scenario, str(out), config, i, g) for i, g in enumerate(theta_groups(scenario.n_theta, n_groups))]
+        earlier = recorded_groups(out) if resume else None
+        groups = theta_groups(scenario.n_theta, n_groups or executor.parallelism)
+        if earlier is not None and (n_groups is None or earlier == groups):
+            groups = earlier
+        elif earlier is not None:
+            raise BankError(f"{out / GROUPS_DIR / GROUPS_FILE}: the run being resumed trained {len(earlier)} groups, "
+                            f"not the {len(groups)} of --groups {n_groups}: resume without --groups, or train anew")
+        record_groups(out, groups)
+        shards += [(scenario, str(out), config, i, g) for i, g in enumerate(groups)]
     names = sorted({s.name for s, *_ in jobs})
     done = executor.map(train_group, shards, desc=f"train {', '.join(names)} ({len(shards)} groups)",
                         weights=[len(s[-1]) for s in shards], attempts_dir=attempts_dir)

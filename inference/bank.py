@@ -80,7 +80,7 @@ def build_models(architecture: dict[str, int], seed: int = 0,
     n = len(members)
     return (DRQN(n, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed, members=members),
             Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members),
-            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2, members=members))
+            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members, stream=2))
 
 
 def file_sha256(path: Path) -> str:
@@ -118,9 +118,9 @@ def read_model_files(folder: Path | str, weights_name: str, meta_name: str, scen
     from safetensors.torch import load
 
     meta_path, weights = join(folder, meta_name), join(folder, weights_name)
-    if not is_file(meta_path):
-        raise BankError(f"{meta_path}: not found ({missing_hint})")
     try:
+        if not is_file(meta_path):
+            raise BankError(f"{meta_path}: not found ({missing_hint})")
         meta = json.loads(read_bytes(meta_path).decode())
     except OSError as e:
         raise BankError(f"{meta_path}: cannot read ({e.strerror or e})") from None

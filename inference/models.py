@@ -18,6 +18,7 @@ import contextlib
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -39,8 +40,6 @@ class MemberInit:
     ``members``: the members' θ indices."""
 
     def __init__(self, seed: int, stream: int, members: Sequence[int]):
-        import numpy as np
-
         self.generators = [torch.Generator().manual_seed(int(np.random.SeedSequence([seed, stream, int(t)])
                                                                 .generate_state(1)[0])) for t in members]
 
@@ -123,16 +122,17 @@ class DRQN(nn.Module):
 
 
 class Predictor(nn.Module):
-    """Prediction model (I): F_θ(Z_0:r-1, a_r-1) for every member θ.
+    """Prediction model (I): F_θ(Z_0:r-1, a_r-1) for every member θ (initial values from ``stream`` 1;
+    the bank's blind predictor uses 2, so the two never start alike).
 
     The LSTM summarises the observations only (actions are unobserved at inference); the action enters
     the heads, so the prediction for every candidate action comes from one summary.
     """
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = PREDICTOR_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0, members: Sequence[int] | None = None):
+                 seed: int = 0, members: Sequence[int] | None = None, stream: int = 1):
         super().__init__()
-        init = MemberInit(seed, 1, range(n_members) if members is None else members)
+        init = MemberInit(seed, stream, range(n_members) if members is None else members)
         self.lstm = EnsembleLSTM(n_cells, hidden, init)
         self.fc = EnsembleLinear(hidden, head_hidden, init)
         self.action_embedding = init.uniform((N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))

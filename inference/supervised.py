@@ -10,7 +10,6 @@ prediction is uniform: it has no behaviour model.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ import torch
 from torch import nn
 
 from recorder import Scenario
-from recorder.storage import join, location, read_bytes
+from recorder.storage import location
 
 from .bank import META_FILE as BANK_META_FILE
 from .bank import BankError, check_tensors, read_model_files, shipped_bank, write_model_files
@@ -141,9 +140,9 @@ def save_supervised(folder: Path, scenario: Scenario, model: Classifier, config:
     return write_model_files(folder, WEIGHTS_FILE, META_FILE, model.state_dict(), meta)
 
 
-def load_supervised(folder: Path | str | None, scenario: Scenario) -> Classifier:
+def load_supervised(folder: Path | str | None, scenario: Scenario, with_meta: bool = False):
     """Load the classifier of the bank in ``folder`` (a path or an fsspec URL; None: the shipped one),
-    checking scenario and hash."""
+    checking scenario and hash; with ``with_meta``: (model, its metadata)."""
     folder = shipped_bank(scenario.name) if folder is None else location(folder)
     meta, tensors, meta_path, weights = read_model_files(
         folder, WEIGHTS_FILE, META_FILE, scenario, ("config",),
@@ -159,7 +158,7 @@ def load_supervised(folder: Path | str | None, scenario: Scenario) -> Classifier
     model.load_state_dict(tensors, strict=True)
     model.eval()
     model.requires_grad_(False)
-    return model
+    return (model, meta) if with_meta else model
 
 
 def supervised_epochs(train_config: dict) -> int:
@@ -214,10 +213,10 @@ def train_supervised_bank(folder: Path, scenario: Scenario, progress=None) -> Pa
 
 def make_supervised(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None, **_) -> SupervisedMethod:
     """Factory of method ``supervised`` (η plays no part)."""
-    method = SupervisedMethod(scenario, load_supervised(bank, scenario))
     folder = shipped_bank(scenario.name) if bank is None else location(bank)
-    method.provenance = {"bank": str(folder),
-                         "bank_sha256": hashlib.sha256(read_bytes(join(folder, WEIGHTS_FILE))).hexdigest()}
+    model, meta = load_supervised(folder, scenario, with_meta=True)
+    method = SupervisedMethod(scenario, model)
+    method.provenance = {"bank": str(folder), "bank_sha256": meta["weights_sha256"]}  # checked against the bytes loaded
     return method
 
 

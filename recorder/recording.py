@@ -520,12 +520,15 @@ def find_recordings(paths: list[str | Path]) -> list[Path | str]:
     found: list[Path | str] = []
     for p in map(location, paths):
         if is_url(p):
-            if is_dir(p):
-                found.extend(find(p, ".mcap"))
-            elif is_file(p):
-                found.append(p)
-            else:
-                raise RecordingError(f"{p}: no such file or folder")
+            try:
+                if is_dir(p):
+                    found.extend(find(p, ".mcap"))
+                elif is_file(p):
+                    found.append(p)
+                else:
+                    raise RecordingError(f"{p}: no such file or folder")
+            except OSError as e:
+                raise RecordingError(f"{p}: cannot read ({e.strerror or e})") from None
         elif p.is_dir():
             found.extend(sorted(f for f in p.rglob("*.mcap") if f.is_file()))
         elif p.is_file():

@@ -40,6 +40,8 @@ def _fs(url: str):
         return url_to_fs(url)
     except (ImportError, ValueError) as e:  # an unknown scheme, or its package missing
         raise OSError(f"no filesystem for this URL ({e})") from None
+    except Exception as e:  # noqa: BLE001 - a filesystem's own failure to start (credentials, network)
+        raise OSError(f"cannot open this URL's filesystem ({type(e).__name__}: {e})") from None
 
 
 def read_bytes(where: str | Path) -> bytes:
@@ -54,34 +56,26 @@ def read_bytes(where: str | Path) -> bytes:
 
 
 def is_file(where: str | Path) -> bool:
+    """Whether a file is there; an :class:`OSError` where a URL's filesystem cannot be reached or
+    asked (no package for its scheme, no access), so that is never mistaken for "not there"."""
     if not is_url(where):
         return Path(where).is_file()
-    try:
-        fs, path = _fs(where)
-        return fs.isfile(path)
-    except OSError:
-        return False
+    fs, path = _fs(where)
+    return fs.isfile(path)
 
 
 def is_dir(where: str | Path) -> bool:
+    """Whether a folder is there (errors as :func:`is_file`)."""
     if not is_url(where):
         return Path(where).is_dir()
-    try:
-        fs, path = _fs(where)
-        return fs.isdir(path)
-    except OSError:
-        return False
+    fs, path = _fs(where)
+    return fs.isdir(path)
 
 
 def find(where: str, suffix: str) -> list[str]:
     """Files under the folder URL ``where`` whose names end in ``suffix``, as URLs, sorted."""
     fs, path = _fs(where)
     return sorted(fs.unstrip_protocol(p) for p in fs.find(path) if p.endswith(suffix))
-
-
-def name(where: str | Path) -> str:
-    """The last component of a path or URL."""
-    return where.rstrip("/").rsplit("/", 1)[-1] if is_url(where) else Path(where).name
 
 
 def absolute(where: str | Path) -> str:

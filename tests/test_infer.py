@@ -243,6 +243,14 @@ def test_recordings_and_banks_read_from_fsspec_urls(tiny_recordings, tiny_bank, 
         assert tiny_recordings[0].name in capsys.readouterr().out
         assert main(["infer", "memory://percept-test/nothing", "--out", str(tmp_path / "x.parquet")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and "memory://percept-test/nothing" in err[0], err
+        assert len(err) == 1 and "memory://percept-test/nothing: no such file or folder" in err[0], err
+        # a filesystem that cannot be asked is said so, not taken for a missing file
+        assert main(["infer", "nosuchfs://bucket/runs", "--out", str(tmp_path / "x.parquet")]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "nosuchfs://bucket/runs: cannot read (no filesystem for this URL" in err[0], err
+        assert main(["infer", "memory://percept-test/runs", "--method", "learned", "--bank", "nosuchfs://b",
+                     "--out", str(tmp_path / "x.parquet")]) == 2
+        err = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+        assert len(err) == 1 and "nosuchfs://b/bank.json: cannot read (no filesystem" in err[0], err
     finally:
         fs.rm("/percept-test", recursive=True)

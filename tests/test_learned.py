@@ -145,7 +145,8 @@ def test_member_draws_and_initial_values_depend_on_theta_alone():
 
 def test_groups_train_the_members_of_one_run(tiny, tiny_bank, tmp_path):
     """θ trained as two groups apart and merged make the very bank of one run with the same seed: every
-    weight bit-identical, the same metrics and the same curves of every θ; the merged bank loads."""
+    weight bit-identical, the same metrics, and every curve row of a group equal to the one run's (a
+    group whose θ all pass skips extra rounds the whole run makes); the merged bank loads."""
     import polars as pl
 
     from cluster import LocalExecutor
@@ -167,6 +168,11 @@ def test_groups_train_the_members_of_one_run(tiny, tiny_bank, tmp_path):
     assert both.height == c2.height
     for col in (c for c in c2.columns if c not in keys):
         assert both[col].equals(both[f"{col}_one"]), col
+    # resumed: the recorded grouping and the finished parts are kept (nothing trains again)
+    again, = train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1))], resume=True)
+    assert load_bank(again, tiny).meta["metrics"]["groups"] == 2
+    with pytest.raises(BankError, match="trained 2 groups, not the 3 of --groups 3"):
+        train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1))], 3, resume=True)
 
 
 def test_merging_parts_checks_them(tiny, tmp_path):
@@ -183,6 +189,26 @@ def test_merging_parts_checks_them(tiny, tmp_path):
         merge_parts(tiny, tmp_path, [part], preset("quick", seed=5), 0.0)
     with pytest.raises(ValueError, match="increasing θ indices"):
         train(tiny, tmp_path / "x", config, progress=False, members=[2, 1])
+    import torch as _torch
+
+    from inference.training import CHECKPOINT_FILE
+
+    ck = _torch.load(part / CHECKPOINT_FILE, weights_only=True)
+    _torch.save({**ck, "format": 1}, part / CHECKPOINT_FILE)  # a checkpoint of the draws before per-θ ones
+    with pytest.raises(BankError, match="'format'.*cannot continue exactly"):
+        train(tiny, part, config, resume=True, progress=False, members=[0, 1, 2])
+
+
+def test_grouping_rules():
+    """Groups hold two θ at least (a lone member is multiplied by another kernel), LSTM widths off the
+    vector alignment are refused for groups, and a resumed run keeps its recorded grouping."""
+    from inference.training.groups import check_groupable, theta_groups
+
+    assert theta_groups(6, 6) == [[0, 1], [2, 3], [4, 5]] and theta_groups(5, 9) == [[0, 1, 2], [3, 4]]
+    assert theta_groups(1, 4) == [[0]] and theta_groups(7, 1) == [list(range(7))]
+    check_groupable(preset("quick"))
+    with pytest.raises(ValueError, match="drqn.hidden to be a multiple of 32"):
+        check_groupable(preset("quick", drqn={"hidden": 12}))
 
 
 def test_restart_replays_its_prefix():

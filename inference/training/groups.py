@@ -7,6 +7,7 @@ holds the very members of a bank trained in one process with the same seed.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,22 +15,61 @@ import torch
 
 from recorder import Scenario
 
-from ..bank import WEIGHTS_FILE, BankError, build_models, ensembles, read_model_files, save_bank
+from ..bank import WEIGHTS_FILE, BankError, build_models, check_tensors, ensembles, read_model_files, save_bank
 from .config import TrainConfig, architecture, resolve, resolved_config
-from .pipeline import CURVES_FILE, PART_FILE, summarise
+from .pipeline import CURVES_FILE, PART_FILE, check_members, summarise
 
 GROUPS_DIR = "groups"  # the parts, under the bank folder: groups/g000, groups/g001, ...
+GROUPS_FILE = "groups.json"  # the grouping of the run, beside the parts
+
+
+LSTM_ALIGN = 32
+"""LSTM widths a multiple of this keep every member's gate tensors aligned (see :func:`check_groupable`)"""
 
 
 def theta_groups(n_theta: int, n_groups: int) -> list[list[int]]:
-    """0..n_theta-1 in ``n_groups`` consecutive groups of sizes differing by at most one."""
+    """0..n_theta-1 in at most ``n_groups`` consecutive groups of sizes differing by at most one, each of
+    at least two θ where there are two: torch multiplies a batch of one matrix by a column with another
+    kernel (a matrix-vector product, summed in another order), so a member alone would round apart."""
     if n_groups < 1:
         raise ValueError(f"groups must be at least 1, got {n_groups}")
-    return [g.tolist() for g in np.array_split(np.arange(n_theta), min(n_groups, n_theta))]
+    return [g.tolist() for g in np.array_split(np.arange(n_theta), max(1, min(n_groups, n_theta // 2)))]
+
+
+def check_groupable(config: TrainConfig) -> None:
+    """Refuse (ValueError) a config whose groups would not reproduce the whole run's members bit for bit:
+    LSTM widths that leave a member's gate block [B, 4H] and state [B, H] off the CPU vector loops'
+    alignment (torch rounds a tensor's tail with other exp/tanh code; replay batches are padded in time
+    for the other per-step tensors, :meth:`EpisodeStore.sample`)."""
+    for name, hidden in (("drqn.hidden", config.drqn.hidden), ("predictor.hidden", config.predictor.hidden)):
+        if hidden % LSTM_ALIGN:
+            raise ValueError(f"training in groups needs {name} to be a multiple of {LSTM_ALIGN} (got {hidden}): "
+                             f"other widths round a member differently by where it sits in its group")
 
 
 def part_folder(out: Path, index: int) -> Path:
     return Path(out) / GROUPS_DIR / f"g{index:03d}"
+
+
+def recorded_groups(out: Path) -> list[list[int]] | None:
+    """The grouping an earlier run of ``out`` used (``groups/groups.json``), or None."""
+    path = Path(out) / GROUPS_DIR / GROUPS_FILE
+    if not path.is_file():
+        return None
+    try:
+        groups = json.loads(path.read_text())["groups"]
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise BankError(f"{path}: field 'groups' is unreadable ({e}); remove the folder to train anew") from None
+    return [[int(t) for t in g] for g in groups]
+
+
+def record_groups(out: Path, groups: list[list[int]]) -> None:
+    """Write the grouping of a run of ``out`` (atomically), for ``--resume``."""
+    folder = Path(out) / GROUPS_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / (GROUPS_FILE + ".tmp")
+    tmp.write_text(json.dumps({"groups": groups}))
+    tmp.replace(folder / GROUPS_FILE)
 
 
 def part_is_done(folder: Path, scenario: Scenario, config: TrainConfig, members: list[int]) -> bool:
@@ -56,10 +96,23 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
     config = resolve(scenario, config)
     expected = resolved_config(scenario, config)
     metas, tensors = [], []
+    keys = None
     for folder in parts:
-        meta, t, meta_path, _ = _read_part(folder, scenario)
+        meta, t, meta_path, weights = _read_part(folder, scenario)
         if meta["train_config"] != expected:
             raise BankError(f"{meta_path}: field 'train_config' differs from this run's config")
+        members = meta["members"]
+        if not isinstance(members, list) or not all(isinstance(m, int) for m in members):
+            raise BankError(f"{meta_path}: field 'members' is not a list of θ indices")
+        try:
+            check_members(scenario, members)
+        except ValueError as e:
+            raise BankError(f"{meta_path}: field 'members': {e}") from None
+        check_tensors(t, weights, dict(ensembles(*build_models(architecture(scenario, config), members=members))))
+        per = meta["per_theta"]
+        if not isinstance(per, dict) or sorted(per) != (keys := sorted(per) if keys is None else keys) \
+                or any(not isinstance(v, list) or len(v) != len(members) for v in per.values()):
+            raise BankError(f"{meta_path}: field 'per_theta' needs the same figures as the other parts, one per member")
         metas.append(meta)
         tensors.append(t)
     members = np.concatenate([np.asarray(m["members"], dtype=np.int64) for m in metas])

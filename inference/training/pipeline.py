@@ -48,6 +48,7 @@ from .rl import QLearner
 CURVES_FILE = "curves.parquet"
 CHECKPOINT_FILE = "checkpoint.pt"
 PART_FILE = "part.json"  # a part's metadata, beside its weights (see :func:`save_part`)
+CHECKPOINT_FORMAT = 2  # 2: per-θ draws and initial values (:mod:`.draws`); a run of 1 cannot continue exactly
 PHASES = ("drqn", "predictor", "blind")
 
 
@@ -110,6 +111,10 @@ class _Run:
         if not path.is_file():
             raise BankError(f"{path}: no checkpoint to resume from")
         ck = read_torch_checkpoint(path)
+        if ck.get("format") != CHECKPOINT_FORMAT:
+            raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept resumes {CHECKPOINT_FORMAT}: "
+                            f"the checkpoint was written by an earlier percept whose random draws differ, so the run "
+                            f"cannot continue exactly; train anew without --resume")
         if ck.get("scenario_sha256") != self.scenario.sha256:
             raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
         if ck.get("config") != self.resolved:
@@ -139,7 +144,8 @@ class _Run:
         if not force and time.perf_counter() - self.last_ckpt <= self.config.schedule.checkpoint_every_s:
             return
         tmp = self.out / (CHECKPOINT_FILE + ".tmp")
-        torch.save({"scenario_sha256": self.scenario.sha256, "config": self.resolved, "done": dict(self.done),
+        torch.save({"format": CHECKPOINT_FORMAT, "scenario_sha256": self.scenario.sha256, "config": self.resolved,
+                    "done": dict(self.done),
                     "members": torch.as_tensor(self.members),
                     "elapsed_s": self.elapsed(), "replay": self.replay.state_dict(),
                     "curves": {phase: {k: torch.as_tensor(np.stack(v)) for k, v in cols.items()}

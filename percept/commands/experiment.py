@@ -29,8 +29,8 @@ class Config(ExecutorOptions):
     """trajectories per configuration (default: 10, or 1 with --quick)"""
     seed: int = 0
     """seed of the recorded trajectories"""
-    bank: Path | None = None
-    """model bank for the learned methods (default: the shipped one)"""
+    bank: str | None = None
+    """model bank for the learned methods, a path or an fsspec URL (default: the shipped one)"""
 
     def __post_init__(self):
         if self.seed < 0:

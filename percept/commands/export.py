@@ -15,7 +15,7 @@ FORMATS = ("minari",)
 class Config:
     format: str | None = field(default=None, metadata={"positional": True, "choices": FORMATS})
     """what to export to: minari"""
-    recordings: list[Path] = field(default_factory=list, metadata={"positional": True})
+    recordings: list[str] = field(default_factory=list, metadata={"positional": True})
     """recording files and folders (searched for *.mcap)"""
     dataset_id: str | None = None
     """Minari dataset id (default: percept/<scenario>/<agents>-v0)"""

@@ -9,7 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 from .._io import ExecutorOptions
+
+if TYPE_CHECKING:
+    from inference.training import TrainConfig
+    from recorder import Scenario
 
 HELP = "train the learned method's model bank (DRQN + LSTM predictor per configuration)"
 
@@ -55,9 +61,9 @@ class Config(ExecutorOptions):
 class Job:
     """One bank to train: its scenario, folder and config."""
 
-    scenario: object
+    scenario: Scenario
     out: Path
-    config: object
+    config: TrainConfig
 
 
 def run(config: Config) -> int:
@@ -142,19 +148,26 @@ def _train(config: Config, jobs: list[Job]) -> list[Path]:
 
     from cluster.jobs import train_sharded
 
+    from inference.training.groups import GROUPS_DIR, check_groupable
+
+    for job in jobs:
+        try:
+            check_groupable(job.config)
+        except ValueError as e:
+            raise CommandError(str(e)) from None
     executor = config.make_executor()
     try:
-        n_groups = config.groups or executor.parallelism
         for job in jobs:
-            largest = max(map(len, theta_groups(job.scenario.n_theta, n_groups)))
+            largest = max(map(len, theta_groups(job.scenario.n_theta, config.groups or executor.parallelism)))
             _check_memory(job.scenario, job.config, largest, CommandError)
         config.out.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(prefix=".percept-attempts-", dir=config.out) as marks:
-            banks = train_sharded(executor, [(j.scenario, j.out, j.config) for j in jobs], n_groups,
+            banks = train_sharded(executor, [(j.scenario, j.out, j.config) for j in jobs], config.groups or None,
                                   resume=config.resume, attempts_dir=Path(marks))
     finally:
         executor.close()
-    print(f"{config.executor}: {len(jobs)} bank(s) in groups of configurations ({n_groups} per bank at most), "
+    counts = [len([p for p in (bank / GROUPS_DIR).iterdir() if p.is_dir()]) for bank in banks]
+    print(f"{config.executor}: {len(jobs)} bank(s) in {', '.join(map(str, counts))} groups of configurations, "
           f"{executor.retries} retried")
     return banks
 
