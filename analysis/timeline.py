@@ -95,30 +95,77 @@ def cell_centres(scenario) -> tuple[np.ndarray, list[str]]:
     return centers, list(scenario.cell_labels)
 
 
-def _position_columns(rec, name: str, scenario, part: str, steps: np.ndarray, rc: np.ndarray) -> None:
-    import rerun as rr
+_STATIC_COLUMNS: dict[str, dict] = {}  # scenario sha256 -> {part: [one-row component columns]}
 
+
+def _static_columns(scenario) -> dict[str, list]:
+    """The static archetypes of :func:`_static` as one-row component columns, built once per scenario."""
     import pyarrow as pa
 
-    xy = np.stack([rc[:, 1] + 0.5, rc[:, 0] + 0.5], axis=1).astype(np.float32)
-    path = _log_static(rec, name, scenario, part)
-    positions = pa.FixedSizeListArray.from_arrays(pa.array(xy.ravel()), type=_arrow_type("point"))  # one per step
-    descriptor = rr.Points2D.descriptor_positions()
-    rec.send_columns(path, indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps)],
-                     columns=[rr.ComponentColumn(descriptor, _ArrowBatch(positions, descriptor))])
+    if scenario.sha256 not in _STATIC_COLUMNS:
+        if len(_STATIC_COLUMNS) >= 16:
+            _STATIC_COLUMNS.clear()
+        _STATIC_COLUMNS[scenario.sha256] = {
+            part: [_Column(batch.component_descriptor(),
+                           pa.ListArray.from_arrays(pa.array([0, len(batch.as_arrow_array())], pa.int32()),
+                                                    batch.as_arrow_array()))
+                   for batch in archetype.as_component_batches()]
+            for part, archetype in _static(scenario).items()}
+    return _STATIC_COLUMNS[scenario.sha256]
 
 
-class _ArrowBatch:
-    """A ready arrow array as a rerun component batch."""
+class _Column:
+    """A ready arrow list array (row k the instances at step k) as a rerun component column."""
 
-    def __init__(self, array, descriptor):
-        self._array, self._descriptor = array, descriptor
+    def __init__(self, descriptor, array):
+        self._descriptor, self._array = descriptor, array
 
     def as_arrow_array(self):
         return self._array
 
     def component_descriptor(self):
         return self._descriptor
+
+
+_DESCRIPTORS: dict[str, object] = {}  # descriptors of the per-step components
+
+
+def _descriptor(component: str):
+    import rerun as rr
+
+    if not _DESCRIPTORS:
+        _DESCRIPTORS.update(positions=rr.Points2D.descriptor_positions(), strips=rr.LineStrips2D.descriptor_strips(),
+                            scalars=rr.Scalars.descriptor_scalars(), text=rr.TextLog.descriptor_text(),
+                            labels=rr.Boxes2D.descriptor_labels(), buffer=rr.Image.descriptor_buffer(),
+                            bars=rr.BarChart.descriptor_values())
+    return _DESCRIPTORS[component]
+
+
+class _Columns:
+    """One recording's entities as ready arrow columns: per entity its static archetype and one column
+    per step-varying component, each sent with one ``send_columns`` call (the SDK's archetype
+    constructors and ``log`` cost more than the data)."""
+
+    def __init__(self, rec, name: str, scenario):
+        import rerun as rr
+
+        self._rec, self._name, self._static = rec, name, _static_columns(scenario)
+        self._time = rr.TimeColumn
+
+    def static(self, part: str) -> None:
+        """Entity ``part``'s static archetype (see :func:`_static`)."""
+        self._rec.send_columns(entity(self._name, *part.split("/")), indexes=[], columns=self._static[part])
+
+    def add(self, part: str, component: str, values, per_step: int = 1) -> None:
+        """Entity ``part``'s ``component`` at steps 0, 1, …: ``values`` an arrow array of ``per_step``
+        instances per step."""
+        import pyarrow as pa
+
+        n = len(values) // per_step
+        array = pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * per_step), values)
+        self._rec.send_columns(entity(self._name, *part.split("/")),
+                               indexes=[self._time(STEP_TIMELINE, sequence=np.arange(n))],
+                               columns=[_Column(_descriptor(component), array)])
 
 
 _ARROW_TYPES: dict[str, object] = {}  # arrow types of rerun components, read off one sample each
@@ -130,16 +177,24 @@ def _arrow_type(component: str):
     if component not in _ARROW_TYPES:
         sample = {"tensor": lambda: rr.components.TensorDataBatch(rr.components.TensorData(array=np.zeros(1))),
                   "strip": lambda: rr.components.LineStrip2DBatch([np.zeros((1, 2), np.float32)]),
-                  "point": lambda: rr.components.Position2DBatch(np.zeros((1, 2), np.float32))}[component]
+                  "point": lambda: rr.components.Position2DBatch(np.zeros((1, 2), np.float32)),
+                  "image": lambda: rr.components.ImageBufferBatch([np.zeros(1, np.uint8)])}[component]
         _ARROW_TYPES[component] = sample().as_arrow_array().type
     return _ARROW_TYPES[component]
 
 
-def trail_column(xy: np.ndarray):
-    """The trail so far at every step as one ``LineStrips2D`` column: row k the strip xy[:k+1] ([N, 2]
-    positions), its arrow array written directly (the SDK converts strips one at a time)."""
+def _points(rc: np.ndarray):
+    """Cell (row, col) positions [N, 2] as N arrow ``Position2D`` values at the cell centres (x, y)."""
     import pyarrow as pa
-    import rerun as rr
+
+    xy = np.stack([rc[:, 1] + 0.5, rc[:, 0] + 0.5], axis=1).astype(np.float32)
+    return pa.FixedSizeListArray.from_arrays(pa.array(xy.ravel()), type=_arrow_type("point"))
+
+
+def trail_strips(xy: np.ndarray):
+    """The trail so far at every step as N arrow ``LineStrip2D`` values: value k the strip xy[:k+1]
+    ([N, 2] positions), written directly (the SDK converts strips one at a time)."""
+    import pyarrow as pa
 
     n = len(xy)
     lengths = np.arange(1, n + 1)
@@ -147,17 +202,15 @@ def trail_column(xy: np.ndarray):
     kind = _arrow_type("strip")
     flat = pa.FixedSizeListArray.from_arrays(pa.array(points.ravel()), type=kind.value_type)
     offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
-    descriptor = rr.LineStrips2D.descriptor_strips()
-    return rr.ComponentColumn(descriptor, _ArrowBatch(pa.ListArray.from_arrays(offsets, flat, type=kind), descriptor))
+    return pa.ListArray.from_arrays(offsets, flat, type=kind)
 
 
-def bar_chart_column(values: np.ndarray):
-    """``BarChart`` values [N, W] as one column for ``send_columns`` (row k the bars of step k).
+def bar_chart_tensors(values: np.ndarray):
+    """``BarChart`` values [N, W] as N arrow ``TensorData`` values (value k the bars of step k).
 
     rerun's Python SDK builds tensors one at a time; the arrow array of N float64 tensors of shape [W]
     is written here directly, in the layout of ``rr.components.TensorData``."""
     import pyarrow as pa
-    import rerun as rr
 
     values = np.ascontiguousarray(values, dtype=np.float64)
     n, width = values.shape
@@ -172,87 +225,96 @@ def bar_chart_column(values: np.ndarray):
                                       children, names, list(union.type_codes)).view(union)
     shape = pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), pa.array(np.full(n, width, dtype=np.uint64)),
                                      type=proto.field("shape").type)
-    tensors = pa.StructArray.from_arrays([shape, pa.nulls(n, type=proto.field("names").type), buffer],
-                                         fields=[proto.field(i) for i in range(proto.num_fields)])
-    descriptor = rr.BarChart.descriptor_values()
-    return rr.ComponentColumn(descriptor, _ArrowBatch(tensors, descriptor))
+    return pa.StructArray.from_arrays([shape, pa.nulls(n, type=proto.field("names").type), buffer],
+                                      fields=[proto.field(i) for i in range(proto.num_fields)])
+
+
+def _image_buffers(pixels: np.ndarray):
+    """Images [N, …] (uint8) as N arrow ``ImageBuffer`` values."""
+    import pyarrow as pa
+
+    n = len(pixels)
+    flat = np.ascontiguousarray(pixels, dtype=np.uint8).reshape(n, -1)
+    offsets = pa.array(np.arange(n + 1, dtype=np.int32) * flat.shape[1])
+    return pa.ListArray.from_arrays(offsets, pa.array(flat.ravel()), type=_arrow_type("image"))
+
+
+def _recording_columns(columns: _Columns, episode) -> None:
+    """Maze, observed and true positions, trail, actions and rewards of one recording."""
+    import pyarrow as pa
+
+    from recorder import ACTION_NAMES
+
+    columns.static("maze")
+    columns.static("maze/grid")
+    columns.static("maze/observed")
+    columns.add("maze/observed", "positions", _points(np.asarray(episode.observations)))
+    gt = episode.ground_truth
+    if gt is not None and gt.positions is not None:
+        columns.static("maze/true")
+        columns.add("maze/true", "positions", _points(gt.positions))
+        xy = np.stack([gt.positions[:, 1] + 0.5, gt.positions[:, 0] + 0.5], axis=1).astype(np.float32)
+        columns.static("maze/trail")
+        columns.add("maze/trail", "strips", trail_strips(xy))
+        if gt.rewards is not None:
+            columns.add("reward", "scalars", pa.array(np.asarray(gt.rewards, dtype=np.float64)))
+    if episode.actions is not None and len(episode.actions):
+        columns.add("actions", "text", pa.array([f"step {k}: {ACTION_NAMES[a]}" for k, a in enumerate(episode.actions)],
+                                                pa.string()))
 
 
 def log_recording(rec, name: str, episode) -> None:
     """Maze, observed and true positions, trail, actions and rewards of one recording."""
-    import rerun as rr
-
-    from recorder import ACTION_NAMES
-
-    scenario = episode.scenario
-    log_maze(rec, name, scenario)
-    steps = np.arange(len(episode.observations))
-    _position_columns(rec, name, scenario, "maze/observed", steps, episode.observations)
-    gt = episode.ground_truth
-    if gt is not None and gt.positions is not None:
-        n = len(gt.positions)
-        _position_columns(rec, name, scenario, "maze/true", steps[:n], gt.positions)
-        xy = np.stack([gt.positions[:, 1] + 0.5, gt.positions[:, 0] + 0.5], axis=1).astype(np.float32)
-        trail = _log_static(rec, name, scenario, "maze/trail")
-        rec.send_columns(trail, indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps[:n])], columns=[trail_column(xy)])
-        if gt.rewards is not None:
-            rec.send_columns(entity(name, "reward"), indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps[:n])],
-                             columns=rr.Scalars.columns(scalars=gt.rewards))
-    if episode.actions is not None and len(episode.actions):
-        text = [f"step {k}: {ACTION_NAMES[a]}" for k, a in enumerate(episode.actions)]
-        rec.send_columns(entity(name, "actions"), indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps[:-1])],
-                         columns=rr.TextLog.columns(text=text))
+    _recording_columns(_Columns(rec, name, episode.scenario), episode)
 
 
 def log_trace(rec, trace, name: str | None = None) -> None:
     """Log one posterior :class:`~inference.Trace` (and its recording) under ``recordings/<name>``."""
-    import rerun as rr
+    import pyarrow as pa
 
     episode = trace.episode
     scenario = episode.scenario
     name = name or Path(episode.path).stem
-    log_recording(rec, name, episode)
-    steps = np.arange(len(trace.posterior))
-    index = [rr.TimeColumn(STEP_TIMELINE, sequence=steps)]
+    columns = _Columns(rec, name, scenario)
+    _recording_columns(columns, episode)
+    n = len(trace.posterior)
     marg = trace.marginals  # [T+1, K]
 
     # uncertain cells filled with Σ_option P(option) · colour(option), and labelled with their top option
     _, labels = cell_centres(scenario)
-    boxes = _log_static(rec, name, scenario, "maze/cells")
     rc = np.array([scenario.cell_position(label) for label in labels])
     base = np.array([_CLASS_COLORS[c] for c in range(len(_CLASS_COLORS))], dtype=np.uint8)[maze_image(scenario)]
-    fill = np.repeat(base[None], len(steps), axis=0)  # [T+1, H, W, 3] the maze, uncertain cells blended below
-    text = [[""] * len(labels) for _ in steps]
+    fill = np.repeat(base[None], n, axis=0)  # [T+1, H, W, 3] the maze, uncertain cells blended below
+    text = np.empty((n, len(labels)), dtype=object)  # [T+1, cells]
     col = 0
     for j, (label, options) in enumerate(scenario.cells):
         block = marg[:, col: col + len(options)]
         fill[:, rc[j, 0], rc[j, 1]] = (block @ np.stack([OPTION_COLORS[o] for o in options])).astype(np.uint8)
         top = block.argmax(axis=1)
-        for k in range(len(steps)):
-            text[k][j] = f"{label}: {options[top[k]]} {block[k, top[k]]:.2f}"
+        heads = [f"{label}: {option} " for option in options]
+        text[:, j] = [heads[t] + f"{p:.2f}" for t, p in zip(top.tolist(), block[np.arange(n), top].tolist())]
         col += len(options)
-    rec.send_columns(boxes, indexes=index,
-                     columns=rr.Boxes2D.columns(labels=[t for row in text for t in row]).partition(
-                         lengths=[len(labels)] * len(steps)))
-    belief = _log_static(rec, name, scenario, "maze/belief")
-    rec.send_columns(belief, indexes=index, columns=rr.Image.columns(buffer=fill.reshape(len(steps), -1)))
+    columns.static("maze/cells")
+    columns.add("maze/cells", "labels", pa.array(text.ravel(), pa.string()), per_step=len(labels))
+    columns.static("maze/belief")
+    columns.add("maze/belief", "buffer", _image_buffers(fill))
 
     # the posterior over θ as a bar chart, one tensor per step
-    rec.send_columns(entity(name, "posterior"), indexes=index, columns=[bar_chart_column(trace.posterior)])
+    columns.add("posterior", "bars", bar_chart_tensors(trace.posterior))
 
     # series: each cell's marginal of every option but the first, p_true, entropy
     col = 0
     for label, options in scenario.cells:
         for o, option in enumerate(options[1:], start=1):
-            path = _log_static(rec, name, scenario, f"marginals/cell{label}/{option}")
-            rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=marg[:, col + o]))
+            part = f"marginals/cell{label}/{option}"
+            columns.static(part)
+            columns.add(part, "scalars", pa.array(marg[:, col + o]))
         col += len(options)
     if episode.ground_truth is not None:
-        p_true = trace.posterior[:, episode.ground_truth.theta]
-        rec.send_columns(_log_static(rec, name, scenario, "p_true"), indexes=index,
-                         columns=rr.Scalars.columns(scalars=p_true))
-    rec.send_columns(_log_static(rec, name, scenario, "entropy"), indexes=index,
-                     columns=rr.Scalars.columns(scalars=trace.entropy))
+        columns.static("p_true")
+        columns.add("p_true", "scalars", pa.array(trace.posterior[:, episode.ground_truth.theta]))
+    columns.static("entropy")
+    columns.add("entropy", "scalars", pa.array(trace.entropy))
 
 
 def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int = 64):
