@@ -2,7 +2,7 @@
 
 Each episode gets the subtree ``recordings/<name>/`` of :mod:`analysis.timeline` on the same ``step``
 timeline and with the same entity names: the maze with the observed position and the uncertain cells
-coloured by their current marginal, the posterior over θ as a bar chart, each cell's marginal and the
+coloured by their current marginal, the posterior over θ as a bar chart, the cells' marginals and the
 entropy (and P(true θ) when the experimenter knows θ) as series, plus what only a live view has: the
 next-action prediction P(a_k | Z_0:k) as a bar chart and the actions taken as a text log. Nothing
 here opens a viewer; the caller passes a stream from :func:`analysis.timeline.open_stream`.
@@ -16,7 +16,8 @@ import numpy as np
 
 from recorder import ACTION_NAMES
 
-from .timeline import OBSERVED_COLOR, OPTION_COLORS, STEP_TIMELINE, TRUE_COLOR, cell_centres, entity, log_maze
+from .timeline import (OBSERVED_COLOR, OPTION_COLORS, STEP_TIMELINE, TRUE_COLOR, cell_centres, entity, log_maze,
+                       marginal_columns, marginal_styles)
 
 
 
@@ -42,9 +43,9 @@ class LiveView:
             self._cells.append((label, options, col, np.stack([OPTION_COLORS[o] for o in options]).astype(np.float64)))
             col += len(options)
         self._paths = {key: entity(name, *key.split("/")) for key in
-                       ("maze/observed", "maze/cells", "posterior", "next_action", "actions", "entropy", "p_true")}
-        self._marginal_paths = [(entity(name, "marginals", f"cell{label}", option), col + o)
-                                for label, options, col, _ in self._cells for o, option in enumerate(options) if o > 0]
+                       ("maze/observed", "maze/cells", "posterior", "next_action", "actions", "marginals", "entropy",
+                        "p_true")}
+        self._shown = marginal_columns(scenario)  # the marginal columns drawn as lines, in the entity's order
         self._last_prediction: np.ndarray | None = None
 
     def begin(self) -> None:
@@ -54,14 +55,10 @@ class LiveView:
         rec.log(p["maze/observed"], rr.Points2D.from_fields(colors=[OBSERVED_COLOR], radii=[0.3], draw_order=10.0), static=True)
         rec.log(p["maze/cells"], rr.Boxes2D.from_fields(centers=self._centers, half_sizes=np.full_like(self._centers, 0.42),
                                                        show_labels=True, draw_order=3.0), static=True)
-        for (path, _), (label, option) in zip(self._marginal_paths, self._marginal_names()):
-            rec.log(path, rr.SeriesLines(names=f"cell {label} {option}"), static=True)
+        rec.log(p["marginals"], marginal_styles(self.scenario), static=True)
         rec.log(p["entropy"], rr.SeriesLines(names="entropy (nats)"), static=True)
         if self.theta_true is not None:
             rec.log(p["p_true"], rr.SeriesLines(names="P(true θ)", colors=[TRUE_COLOR]), static=True)
-
-    def _marginal_names(self):
-        return [(label, option) for label, options, _, _ in self._cells for o, option in enumerate(options) if o > 0]
 
     def log_step(self, k: int, observation_rc: tuple[int, int], posterior, action: int | None = None) -> None:
         """Log step ``k``: observation z_k (row, col), the :class:`~inference.StepPosterior` after it and
@@ -80,8 +77,7 @@ class LiveView:
         rec.log(p["maze/cells"], rr.Boxes2D.from_fields(colors=np.array(colors).astype(np.uint8), labels=labels))
         rec.log(p["posterior"], rr.BarChart(posterior.posterior))
         rec.log(p["next_action"], rr.BarChart(posterior.action_probs))
-        for path, col in self._marginal_paths:
-            rec.log(path, rr.Scalars(marg[col]))
+        rec.log(p["marginals"], rr.Scalars(marg[self._shown]))
         rec.log(p["entropy"], rr.Scalars(posterior.entropy))
         if self.theta_true is not None:
             rec.log(p["p_true"], rr.Scalars(posterior.posterior[self.theta_true]))

@@ -2,8 +2,9 @@
 
 Each recording gets its own subtree ``recordings/<name>/`` on one ``step`` timeline: the maze (walls,
 injuries, start, uncertain cells labelled and coloured by their current marginal), the observed
-position and, with ground truth, the true position and its trail; the posterior as a bar chart; each
-cell's marginal, ``p_true`` and the entropy as series. :func:`blueprint` lays this out, one tab per
+position and, with ground truth, the true position and its trail; the posterior as a bar chart; the
+cells' marginals (one entity ``marginals``, one named line per cell and option), ``p_true`` and the
+entropy as series. :func:`blueprint` lays this out, one tab per
 recording. Nothing here opens a viewer: the caller picks a sink (file, spawn, connect).
 """
 
@@ -67,10 +68,9 @@ def _static(scenario) -> dict:
         "p_true": rr.SeriesLines(names="P(true θ)", colors=[TRUE_COLOR]),
         "entropy": rr.SeriesLines(names="entropy (nats)", colors=[_ENTROPY]),
     }
-    for j, (label, options) in enumerate(scenario.cells):
-        for o, option in enumerate(options[1:], start=1):
-            styles[f"marginals/cell{label}/{option}"] = rr.SeriesLines(
-                names=f"cell {label} {option}", colors=[_SERIES_COLORS[(j + o - 1) % len(_SERIES_COLORS)]])
+    series = [(f"cell {label} {option}", _SERIES_COLORS[(j + o - 1) % len(_SERIES_COLORS)])
+              for j, (label, options) in enumerate(scenario.cells) for o, option in enumerate(options[1:], start=1)]
+    styles["marginals"] = rr.SeriesLines(names=[n for n, _ in series], colors=[c for _, c in series])
     if len(_STATIC) >= 16:
         _STATIC.clear()
     return _STATIC.setdefault(scenario.sha256, styles)
@@ -87,6 +87,22 @@ def log_maze(rec, name: str, scenario) -> None:
     """The static maze of recording ``name``: its annotation context and segmentation image."""
     _log_static(rec, name, scenario, "maze")
     _log_static(rec, name, scenario, "maze/grid")
+
+
+def marginal_columns(scenario) -> list[int]:
+    """Columns of :class:`~inference.Cells` shown as series: every option of each cell but its first,
+    in the order of the ``marginals`` entity's lines."""
+    out, col = [], 0
+    for _, options in scenario.cells:
+        out.extend(range(col + 1, col + len(options)))
+        col += len(options)
+    return out
+
+
+def marginal_styles(scenario):
+    """The ``SeriesLines`` of the ``marginals`` entity: one named, coloured line per entry of
+    :func:`marginal_columns`."""
+    return _static(scenario)["marginals"]
 
 
 def cell_centres(scenario) -> tuple[np.ndarray, list[str]]:
@@ -141,31 +157,54 @@ def _descriptor(component: str):
     return _DESCRIPTORS[component]
 
 
-class _Columns:
-    """One recording's entities as ready arrow columns: per entity its static archetype and one column
-    per step-varying component, each sent with one ``send_columns`` call (the SDK's archetype
-    constructors and ``log`` cost more than the data)."""
+_STEPS: dict[tuple[int, int], tuple] = {}  # (steps, instances per step) -> (step index column, list offsets)
 
-    def __init__(self, rec, name: str, scenario):
+
+def _steps(n: int, per_step: int = 1) -> tuple:
+    """The ``step`` index 0..n-1 and the offsets [n+1] of ``per_step`` instances per step, built once
+    per size (every recording of a length shares them)."""
+    key = (n, per_step)
+    if key not in _STEPS:
+        import pyarrow as pa
         import rerun as rr
 
-        self._rec, self._name, self._static = rec, name, _static_columns(scenario)
-        self._time = rr.TimeColumn
+        if len(_STEPS) >= 4096:
+            _STEPS.clear()
+        _STEPS[key] = (rr.TimeColumn(STEP_TIMELINE, sequence=np.arange(n)),
+                       pa.array(np.arange(n + 1, dtype=np.int32) * per_step))
+    return _STEPS[key]
+
+
+class _Columns:
+    """One recording's entities as rerun chunks built from ready arrow columns: per entity its static
+    archetype and one chunk per step-varying component. :meth:`send` sends them all at once (rerun's
+    archetype constructors, ``log`` and one send per entity cost more than the data)."""
+
+    def __init__(self, name: str, scenario):
+        import rerun as rr
+
+        self._name, self._static = name, _static_columns(scenario)
+        self._chunk = rr.chunk.Chunk.from_columns
+        self.chunks: list = []
 
     def static(self, part: str) -> None:
         """Entity ``part``'s static archetype (see :func:`_static`)."""
-        self._rec.send_columns(entity(self._name, *part.split("/")), indexes=[], columns=self._static[part])
+        self.chunks.append(self._chunk(entity(self._name, *part.split("/")), indexes=[], columns=self._static[part]))
 
     def add(self, part: str, component: str, values, per_step: int = 1) -> None:
         """Entity ``part``'s ``component`` at steps 0, 1, …: ``values`` an arrow array of ``per_step``
         instances per step."""
         import pyarrow as pa
 
-        n = len(values) // per_step
-        array = pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * per_step), values)
-        self._rec.send_columns(entity(self._name, *part.split("/")),
-                               indexes=[self._time(STEP_TIMELINE, sequence=np.arange(n))],
-                               columns=[_Column(_descriptor(component), array)])
+        index, offsets = _steps(len(values) // per_step, per_step)
+        self.chunks.append(self._chunk(entity(self._name, *part.split("/")), indexes=[index],
+                                       columns=[_Column(_descriptor(component), pa.ListArray.from_arrays(offsets, values))]))
+
+    def send(self, rec) -> None:
+        """Send the chunks to ``rec``."""
+        import rerun as rr
+
+        rr.send_chunks(self.chunks, recording=rec)
 
 
 _ARROW_TYPES: dict[str, object] = {}  # arrow types of rerun components, read off one sample each
@@ -198,11 +237,15 @@ def trail_strips(xy: np.ndarray):
 
     n = len(xy)
     lengths = np.arange(1, n + 1)
-    points = np.concatenate([xy[:k] for k in lengths]).astype(np.float32)  # [Σ_k (k+1), 2]
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    within = np.arange(offsets[-1]) - np.repeat(offsets[:-1], lengths)  # strip k holds points 0..k
+    points = np.ascontiguousarray(xy[within], dtype=np.float32)  # [Σ_k (k+1), 2]
     kind = _arrow_type("strip")
     flat = pa.FixedSizeListArray.from_arrays(pa.array(points.ravel()), type=kind.value_type)
-    offsets = pa.array(np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32))
-    return pa.ListArray.from_arrays(offsets, flat, type=kind)
+    return pa.ListArray.from_arrays(pa.array(offsets), flat, type=kind)
+
+
+_TENSOR_PARTS: dict[tuple[int, int], tuple] = {}  # (n, width) -> the parts of n tensors of shape [width] but the values
 
 
 def bar_chart_tensors(values: np.ndarray):
@@ -217,16 +260,22 @@ def bar_chart_tensors(values: np.ndarray):
     proto = _arrow_type("tensor")
     union = proto.field("buffer").type
     names = [union.field(i).name for i in range(union.num_fields)]
-    children = [pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32) * width), pa.array(values.ravel()),
-                                         type=union.field(i).type) if name == "F64" else pa.array([], type=union.field(i).type)
-                for i, name in enumerate(names)]
-    code = union.type_codes[names.index("F64")]
-    buffer = pa.UnionArray.from_dense(pa.array(np.full(n, code, dtype=np.int8)), pa.array(np.arange(n, dtype=np.int32)),
-                                      children, names, list(union.type_codes)).view(union)
-    shape = pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), pa.array(np.full(n, width, dtype=np.uint64)),
-                                     type=proto.field("shape").type)
-    return pa.StructArray.from_arrays([shape, pa.nulls(n, type=proto.field("names").type), buffer],
-                                      fields=[proto.field(i) for i in range(proto.num_fields)])
+    f64 = names.index("F64")
+    if (n, width) not in _TENSOR_PARTS:
+        if len(_TENSOR_PARTS) >= 4096:
+            _TENSOR_PARTS.clear()
+        _TENSOR_PARTS[n, width] = (
+            [pa.array([], type=union.field(i).type) for i in range(union.num_fields)],
+            pa.array(np.arange(n + 1, dtype=np.int32) * width),  # offsets of the F64 child
+            pa.array(np.full(n, union.type_codes[f64], dtype=np.int8)), pa.array(np.arange(n, dtype=np.int32)),
+            pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), pa.array(np.full(n, width, dtype=np.uint64)),
+                                     type=proto.field("shape").type),
+            pa.nulls(n, type=proto.field("names").type))
+    empty, offsets, codes, rows, shape, no_names = _TENSOR_PARTS[n, width]
+    children = list(empty)
+    children[f64] = pa.ListArray.from_arrays(offsets, pa.array(values.ravel()), type=union.field(f64).type)
+    buffer = pa.UnionArray.from_dense(codes, rows, children, names, list(union.type_codes)).view(union)
+    return pa.StructArray.from_arrays([shape, no_names, buffer], fields=[proto.field(i) for i in range(proto.num_fields)])
 
 
 def _image_buffers(pixels: np.ndarray):
@@ -265,7 +314,25 @@ def _recording_columns(columns: _Columns, episode) -> None:
 
 def log_recording(rec, name: str, episode) -> None:
     """Maze, observed and true positions, trail, actions and rewards of one recording."""
-    _recording_columns(_Columns(rec, name, episode.scenario), episode)
+    columns = _Columns(name, episode.scenario)
+    _recording_columns(columns, episode)
+    columns.send(rec)
+
+
+_HUNDREDTHS = np.array([f"{k / 100:.2f}" for k in range(101)], dtype=object)
+
+
+def two_decimals(p: np.ndarray) -> np.ndarray:
+    """``f"{x:.2f}"`` of every x in ``p`` [N] as an object array of str: values in [0, 1] by table, the
+    rest (and those within 1e-6 of a rounding tie, where x·100 may round the other way) by Python."""
+    scaled = p * 100
+    q = np.rint(scaled)
+    table = (np.abs(scaled - np.floor(scaled) - 0.5) > 1e-6) & (q >= 0) & (q <= 100) & ~np.signbit(p)
+    out = np.empty(len(p), dtype=object)
+    out[table] = _HUNDREDTHS[q[table].astype(np.intp)]
+    for i in np.flatnonzero(~table):
+        out[i] = f"{p[i]:.2f}"
+    return out
 
 
 def log_trace(rec, trace, name: str | None = None) -> None:
@@ -275,7 +342,7 @@ def log_trace(rec, trace, name: str | None = None) -> None:
     episode = trace.episode
     scenario = episode.scenario
     name = name or Path(episode.path).stem
-    columns = _Columns(rec, name, scenario)
+    columns = _Columns(name, scenario)
     _recording_columns(columns, episode)
     n = len(trace.posterior)
     marg = trace.marginals  # [T+1, K]
@@ -291,8 +358,8 @@ def log_trace(rec, trace, name: str | None = None) -> None:
         block = marg[:, col: col + len(options)]
         fill[:, rc[j, 0], rc[j, 1]] = (block @ np.stack([OPTION_COLORS[o] for o in options])).astype(np.uint8)
         top = block.argmax(axis=1)
-        heads = [f"{label}: {option} " for option in options]
-        text[:, j] = [heads[t] + f"{p:.2f}" for t, p in zip(top.tolist(), block[np.arange(n), top].tolist())]
+        heads = np.array([f"{label}: {option} " for option in options], dtype=object)
+        text[:, j] = heads[top] + two_decimals(block[np.arange(n), top])
         col += len(options)
     columns.static("maze/cells")
     columns.add("maze/cells", "labels", pa.array(text.ravel(), pa.string()), per_step=len(labels))
@@ -302,19 +369,16 @@ def log_trace(rec, trace, name: str | None = None) -> None:
     # the posterior over θ as a bar chart, one tensor per step
     columns.add("posterior", "bars", bar_chart_tensors(trace.posterior))
 
-    # series: each cell's marginal of every option but the first, p_true, entropy
-    col = 0
-    for label, options in scenario.cells:
-        for o, option in enumerate(options[1:], start=1):
-            part = f"marginals/cell{label}/{option}"
-            columns.static(part)
-            columns.add(part, "scalars", pa.array(marg[:, col + o]))
-        col += len(options)
+    # series: each cell's marginal of every option but the first (one entity, one line each), p_true, entropy
+    shown = marginal_columns(scenario)
+    columns.static("marginals")
+    columns.add("marginals", "scalars", pa.array(marg[:, shown].ravel()), per_step=len(shown))
     if episode.ground_truth is not None:
         columns.static("p_true")
         columns.add("p_true", "scalars", pa.array(trace.posterior[:, episode.ground_truth.theta]))
     columns.static("entropy")
     columns.add("entropy", "scalars", pa.array(trace.entropy))
+    columns.send(rec)
 
 
 def blueprint(names: Sequence[str], with_posterior: bool = True, max_tabs: int = 64):

@@ -149,9 +149,16 @@ def test_infer_command_writes_parquet_and_rrd(tmp_path, rescue, rescue_recording
     for c in chunks:
         by_path.setdefault(c.entity_path, []).append(c)
     root = f"/recordings/{name}"
-    for sub in ("maze/grid", "maze/observed", "maze/true", "maze/cells", "posterior", "p_true", "entropy",
-                "marginals/cell1/wall", "marginals/cell5/injury"):
+    for sub in ("maze/grid", "maze/observed", "maze/true", "maze/cells", "posterior", "p_true", "entropy", "marginals"):
         assert f"{root}/{sub}" in by_path, sub
+    # the marginals: one entity, one named line per cell and option but the first
+    styles = [c.to_record_batch() for c in by_path[f"{root}/marginals"] if c.is_static]
+    assert styles[0].column("SeriesLines:names").to_pylist()[0][:2] == ["cell 1 wall", "cell 2 wall"]
+    lines = [c.to_record_batch() for c in by_path[f"{root}/marginals"] if not c.is_static]
+    marg = {s: v for b in lines for s, v in zip(b.column("step").to_pylist(), b.column("Scalars:scalars").to_pylist())}
+    shown = [trace.cells.columns.index(c) for c in ("cell1_wall", "cell2_wall")]
+    assert np.allclose(marg[6][:2], trace.marginals[6, shown]) and len(marg[6]) == len(styles[0].column(
+        "SeriesLines:names").to_pylist()[0])
     bars = [c.to_record_batch() for c in by_path[f"{root}/posterior"] if not c.is_static]
     steps = sorted(s for b in bars for s in b.column("step").to_pylist())
     assert steps == list(range(eps[1].n_steps + 1))

@@ -268,7 +268,7 @@ def test_live_view_logs_strictly(rescue, tmp_path):
     for chunk in RrdReader(tmp_path / "live.rrd").stream().to_chunks():
         rows[str(chunk.entity_path)] = rows.get(str(chunk.entity_path), 0) + chunk.num_rows
     assert rows["/recordings/ep/posterior"] == 3 and rows["/recordings/ep/next_action"] == 3
-    assert "/recordings/ep/marginals/cell1/wall" in rows and rows["/recordings/ep/actions"] == 3
+    assert rows["/recordings/ep/marginals"] == 1 + 3 and rows["/recordings/ep/actions"] == 3  # static styles + 3 steps
 
 
 def _free_port() -> int:

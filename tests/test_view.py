@@ -90,3 +90,15 @@ def test_view_missing_path_is_a_one_line_error(tmp_path, capsys):
     """A path that does not exist exits with status 2 and a one-line message."""
     assert main(["view", str(tmp_path / "nope.mcap"), "--rrd", str(tmp_path / "x.rrd")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_two_decimals_matches_python_formatting():
+    """The cell labels' table formatting equals f"{x:.2f}" for random values, exact hundredths,
+    rounding ties, signed zeros, values outside [0, 1] and NaN."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.random(20_000), np.arange(101) / 100, (np.arange(100) + 0.5) / 100,
+                        [0.0, -0.0, -1e-17, 1.0, 1 + 1e-16, 0.125, 0.135, 0.145, 1.5, -0.3, np.nan,
+                         np.nextafter(0.005, 1.0), np.nextafter(0.005, 0.0)]])
+    assert list(timeline.two_decimals(x)) == [f"{v:.2f}" for v in x.tolist()]
