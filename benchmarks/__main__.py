@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -242,25 +243,41 @@ def bench_rerun(table: Table, method, episodes: list, repeats: int) -> None:
               TARGETS["rerun_rate"], "trail, belief image, bar chart, series as columns")
 
 
+def _idle_and_busy(fn, repeats: int, n_busy: int) -> tuple[float, float]:
+    """Median wall times of ``fn()`` alone and beside ``n_busy`` CPU-bound processes, the two
+    interleaved repeat by repeat so that other work on the machine drifts into both alike."""
+    from benchmarks._harness import competitors, median_time
+
+    idle, busy = [], []
+    for _ in range(max(1, repeats)):
+        idle.append(median_time(fn, 1))
+        with competitors(n_busy):
+            busy.append(median_time(fn, 1))
+    return statistics.median(idle), statistics.median(busy)
+
+
 def bench_busy(table: Table, methods: dict, episodes: list, best: dict, repeats: int, n_busy: int) -> None:
-    """The best batch of each method again beside ``n_busy`` CPU-bound processes; fraction of idle."""
-    from benchmarks._harness import competitors
+    """The best batch of each method alone and beside ``n_busy`` CPU-bound processes; fraction of idle.
+    First the same for a plain CPU loop: what the scheduler leaves a one-thread process."""
+    from benchmarks._harness import cpu_loop
     from inference import run_batch
 
+    idle, busy = _idle_and_busy(cpu_loop, max(3, repeats), n_busy)
+    table.add("busy", f"one-thread CPU loop: busy / idle, {n_busy} competing processes", idle / busy, "fraction",
+              note="what the scheduler leaves one thread: the bound for one-thread rows below")
     for name, method in methods.items():
-        b, idle = best[name]
+        b, _ = best[name]
         eps = episodes[: max(b, min(len(episodes), 256))]
         steps = sum(e.n_steps + 1 for e in eps)
-        with competitors(n_busy):
-            rate = steps / _median(lambda: run_batch(method, eps, block_size=b), repeats)
-        table.add("busy", f"{name} batch {b}, {n_busy} competing processes", rate, "rec-steps/s")
-        table.add("busy", f"{name}: busy / idle", rate / idle, "fraction", TARGETS["busy_fraction"])
+        idle, busy = _idle_and_busy(lambda: run_batch(method, eps, block_size=b), repeats, n_busy)
+        table.add("busy", f"{name} batch {b}, {n_busy} competing processes", steps / busy, "rec-steps/s",
+                  note=f"alone {steps / idle:,.0f}")
+        table.add("busy", f"{name}: busy / idle", idle / busy, "fraction", TARGETS["busy_fraction"])
 
 
 def bench_train_busy(table: Table, scenario, repeats: int, n_busy: int) -> None:
-    """A short training run (every phase, a few steps each) idle and beside ``n_busy`` CPU-bound
+    """A short training run (every phase, a few steps each) alone and beside ``n_busy`` CPU-bound
     processes: training keeps its speed only with the thread count percept picks."""
-    from benchmarks._harness import competitors
     from inference.training import preset, train
 
     config = preset("quick", drqn={"iterations": 12, "pretrain_steps": 10},
@@ -269,9 +286,7 @@ def bench_train_busy(table: Table, scenario, repeats: int, n_busy: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         runs = iter(range(1000))
         run = lambda: train(scenario, Path(tmp) / str(next(runs)), config, progress=False)  # noqa: E731
-        idle = _median(run, repeats)
-        with competitors(n_busy):
-            busy = _median(run, repeats)
+        idle, busy = _idle_and_busy(run, repeats, n_busy)
     table.add("busy", "train, 12 DRQN iterations + short fits, idle", idle, "s")
     table.add("busy", f"train, {n_busy} competing processes", busy, "s")
     table.add("busy", "train: busy / idle speed", idle / busy, "fraction", TARGETS["busy_fraction"])

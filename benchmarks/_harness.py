@@ -54,8 +54,14 @@ _SPIN = "import time\nwhile True:\n    pass\n"
 
 @contextmanager
 def competitors(n: int, settle_s: float = 0.5):
-    """``n`` CPU-bound processes (one busy loop each) for the duration of the block."""
-    procs = [subprocess.Popen([sys.executable, "-c", _SPIN]) for _ in range(n)]
+    """``n`` CPU-bound processes (one busy loop each) for the duration of the block.
+
+    They run in a session of their own, as other people's work does. Started in this process's
+    session, Linux's autogroup scheduling (``/proc/sys/kernel/sched_autogroup_enabled``) would count
+    them as this process's own threads: the session's CPU share would be split three ways and a
+    one-thread process would keep at most a third of it whatever its code does (measured with
+    training: 0.28 of idle speed in this session, 0.52 in their own, interleaved)."""
+    procs = [subprocess.Popen([sys.executable, "-c", _SPIN], start_new_session=True) for _ in range(n)]
     try:
         time.sleep(settle_s)
         yield procs
@@ -64,3 +70,11 @@ def competitors(n: int, settle_s: float = 0.5):
             p.kill()
         for p in procs:
             p.wait()
+
+
+def cpu_loop(n: int = 3_000_000) -> None:
+    """A fixed single-threaded CPU-bound loop: beside competitors, its busy/idle speed is what the
+    scheduler leaves any one-thread process (the bound for the replay and training figures)."""
+    x = 0
+    for i in range(n):
+        x += i * i
