@@ -49,7 +49,8 @@ def machine(threads: int) -> dict:
             "numpy": np.__version__, "load_average_1min_start": os.getloadavg()[0]}
 
 
-_SPIN = "import time\nwhile True:\n    pass\n"
+# a busy loop that ends when the process that started it is gone (a session of its own gets no hangup)
+_SPIN = "import os, sys\nparent = int(sys.argv[1])\nwhile os.getppid() == parent:\n    for _ in range(200_000):\n        pass\n"
 
 
 @contextmanager
@@ -61,7 +62,7 @@ def competitors(n: int, settle_s: float = 0.5):
     them as this process's own threads: the session's CPU share would be split three ways and a
     one-thread process would keep at most a third of it whatever its code does (measured with
     training: 0.28 of idle speed in this session, 0.52 in their own, interleaved)."""
-    procs = [subprocess.Popen([sys.executable, "-c", _SPIN], start_new_session=True) for _ in range(n)]
+    procs = [subprocess.Popen([sys.executable, "-c", _SPIN, str(os.getpid())], start_new_session=True) for _ in range(n)]
     try:
         time.sleep(settle_s)
         yield procs
