@@ -53,6 +53,9 @@ def _t(x: torch.Tensor) -> torch.Tensor:
     return x.detach().transpose(1, 2).contiguous()
 
 
+_FLAT_GATHER = 16  # recordings from which _Cell gathers from its flat table
+
+
 class _Cell:
     """One step of an :class:`~inference.models.EnsembleLSTM` on free-cell inputs: the input's W_ih row
     and the bias come from one table lookup, the recurrence is one ``baddbmm`` (none from the zero
@@ -64,17 +67,21 @@ class _Cell:
         order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd), torch.arange(2 * hd, 3 * hd)])
         table = (lstm.w_x + lstm.bias).detach()[..., order]  # [Θ, F, 4H]
         n_theta, n_free, _ = table.shape
-        # rows θ·F + z of one flat table: a gather of whole rows along dim 0 (index_select along dim 1
-        # of [Θ, F, 4H] was 5x slower at 256 recordings)
+        # many recordings: rows θ·F + z of the flat table, a gather of whole rows along dim 0 (index_select
+        # along dim 1 of [Θ, F, 4H] was 5x slower at 256 recordings); a few: along dim 1, which costs
+        # fewer small ops
         self.table = table.reshape(n_theta * n_free, 4 * hd).contiguous()  # [Θ·F, 4H]
+        self.table3 = self.table.view(n_theta, n_free, 4 * hd)  # [Θ, F, 4H], the same memory
         self.row0 = (torch.arange(n_theta) * n_free)[:, None]  # [Θ, 1]
         self.w_h = lstm.w_h.detach()[..., order].contiguous()  # [Θ, H, 4H]
         self.hidden = hd
 
     def __call__(self, z: torch.Tensor, state: LSTMState | None) -> LSTMState:
         hd = self.hidden
-        n_theta = self.row0.shape[0]
-        g = self.table.index_select(0, (self.row0 + z).reshape(-1)).view(n_theta, len(z), 4 * hd)  # [Θ, R, 4H]
+        if len(z) < _FLAT_GATHER:
+            g = self.table3.index_select(1, z)  # [Θ, R, 4H]
+        else:
+            g = self.table.index_select(0, (self.row0 + z).reshape(-1)).view(self.row0.shape[0], len(z), 4 * hd)
         if state is not None:
             g = g.baddbmm_(state[0], self.w_h)
         s = torch.sigmoid(g[..., : 3 * hd])
@@ -139,7 +146,7 @@ class LearnedMethod:
         """Both LSTMs one observation on, and the parts of the heads that do not depend on z_{k+1}."""
         zt = torch.from_numpy(np.asarray(z, dtype=np.int64))
         p_state = self._p_cell(zt, None if state is None else state.p_state)
-        y = torch.bmm(self._head_w, p_state[0].transpose(1, 2)).add_(self._head_b)  # [Θ, 2D, R]: fc and end_fc together
+        y = torch.baddbmm(self._head_b, self._head_w, p_state[0].transpose(1, 2))  # [Θ, 2D, R]: fc and end_fc together
         base = y[:, : self._d]
         end_logit = torch.baddbmm(self._end_b, self._end_w, y[:, self._d:].relu_())[:, 0]  # [Θ, R]
         if self._drqn is None:
@@ -155,7 +162,7 @@ class LearnedMethod:
         x = torch.add(base[:, :, None], self._emb).relu_().reshape(n, d, N_ACTIONS * r)  # [Θ, D, A·R]
         zt = torch.from_numpy(np.asarray(z, dtype=np.int64)).repeat(N_ACTIONS)  # [A·R]
         if self.likelihood == "categorical":
-            logits = torch.bmm(self._cat_w, x).add_(self._cat_b)  # [Θ, F, A·R] (baddbmm would first copy the bias out)
+            logits = torch.baddbmm(self._cat_b, self._cat_w, x)  # [Θ, F, A·R]
             top = logits.amax(dim=1, keepdim=True)
             lse = torch.sub(logits, top).exp_().sum(dim=1).log_().add_(top[:, 0])  # [Θ, A·R]
             picked = logits.gather(1, zt[None, None].expand(n, 1, -1))[:, 0]
