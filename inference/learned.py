@@ -53,23 +53,37 @@ def _t(x: torch.Tensor) -> torch.Tensor:
     return x.detach().transpose(1, 2).contiguous()
 
 
+_FLAT_GATHER = 16  # recordings from which _Cell gathers from its flat table
+
+
 class _Cell:
     """One step of an :class:`~inference.models.EnsembleLSTM` on free-cell inputs: the input's W_ih row
     and the bias come from one table lookup, the recurrence is one ``baddbmm`` (none from the zero
-    state). Gates are stored in the order (i, f, o, g), so one sigmoid covers three."""
+    state) accumulating into the looked-up rows in place. Gates are stored in the order (i, f, o, g),
+    so one sigmoid covers three."""
 
     def __init__(self, lstm):
         hd = lstm.hidden
         order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd), torch.arange(2 * hd, 3 * hd)])
-        self.table = (lstm.w_x + lstm.bias).detach()[..., order].contiguous()  # [Θ, F, 4H]
+        table = (lstm.w_x + lstm.bias).detach()[..., order]  # [Θ, F, 4H]
+        n_theta, n_free, _ = table.shape
+        # many recordings: rows θ·F + z of the flat table, a gather of whole rows along dim 0 (index_select
+        # along dim 1 of [Θ, F, 4H] was 5x slower at 256 recordings); a few: along dim 1, which costs
+        # fewer small ops
+        self.table = table.reshape(n_theta * n_free, 4 * hd).contiguous()  # [Θ·F, 4H]
+        self.table3 = self.table.view(n_theta, n_free, 4 * hd)  # [Θ, F, 4H], the same memory
+        self.row0 = (torch.arange(n_theta) * n_free)[:, None]  # [Θ, 1]
         self.w_h = lstm.w_h.detach()[..., order].contiguous()  # [Θ, H, 4H]
         self.hidden = hd
 
     def __call__(self, z: torch.Tensor, state: LSTMState | None) -> LSTMState:
         hd = self.hidden
-        g = self.table.index_select(1, z)  # [Θ, R, 4H]
+        if len(z) < _FLAT_GATHER:
+            g = self.table3.index_select(1, z)  # [Θ, R, 4H]
+        else:
+            g = self.table.index_select(0, (self.row0 + z).reshape(-1)).view(self.row0.shape[0], len(z), 4 * hd)
         if state is not None:
-            g = torch.baddbmm(g, state[0], self.w_h)
+            g = g.baddbmm_(state[0], self.w_h)
         s = torch.sigmoid(g[..., : 3 * hd])
         c = torch.tanh(g[..., 3 * hd:]).mul_(s[..., :hd])
         if state is not None:
