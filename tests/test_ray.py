@@ -185,7 +185,7 @@ def test_train_through_ray_matches_one_local_run(cluster, tiny, tiny_bank, tmp_p
                  str(tmp_path / "banks"), "--executor", "ray", "--groups", "2"]) == 0
     seed1, seed2 = tmp_path / "banks" / "tiny" / "seed1", tmp_path / "banks" / "tiny" / "seed2"
     _same_members(tiny_bank, seed1, tiny)
-    assert sorted(p.name for p in (seed1 / "groups").iterdir()) == ["g000", "g001"]
+    assert sorted(p.name for p in (seed1 / "groups").iterdir()) == ["g000", "g001", "groups.json"]
     assert load_bank(seed2, tiny).meta["seed"] == 2
     assert not torch.equal(load_bank(seed1, tiny).drqn.q.weight, load_bank(seed2, tiny).drqn.q.weight)
 
