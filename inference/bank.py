@@ -200,11 +200,20 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         raise BankError(f"{meta_path}: field 'architecture' has {arch['n_theta']} members over {arch['n_cells']} "
                         f"cells; scenario {scenario.name!r} has {scenario.n_theta} and {scenario.world.n_free}")
     drqn, predictor, blind = build_models(arch)
+    if "drqn_model" in arch or "predictor_model" in arch:  # a network shared by every θ (inference.shared)
+        from .shared import build_bank_models, check_architecture
+
+        check_architecture(arch, scenario, meta_path, BankError)
+        drqn, predictor, blind = build_bank_models(arch, scenario)
     check_tensors(tensors, weights, dict(ensembles(drqn, predictor, blind)))
     for prefix, module in ensembles(drqn, predictor, blind):  # names, shapes, dtypes, values checked above
         module.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
         module.eval()
         module.requires_grad_(False)
+    if "drqn_model" in arch or "predictor_model" in arch:  # served as the per-θ ensembles they equal
+        from .shared import as_members
+
+        drqn, predictor, blind = as_members(drqn), as_members(predictor), as_members(blind)
     return Bank(folder, meta, drqn, predictor, blind)
 
 

@@ -11,9 +11,10 @@
 - :mod:`.groups`: θ trained in groups apart (on Ray workers) and merged into one bank.
 """
 
-from .config import PRESETS, BlindConfig, DRQNConfig, PredictorConfig, Schedule, TrainConfig, demonstrations, preset
+from .config import (PRESETS, BlindConfig, DRQNConfig, PredictorConfig, Schedule, TrainConfig, demonstrations, networks,
+                     preset)
 from .pipeline import CHECKPOINT_FILE, CURVES_FILE, evaluate, train
 
 __all__ = ["PRESETS", "BlindConfig", "DRQNConfig", "PredictorConfig", "Schedule", "TrainConfig", "demonstrations",
-           "preset",
+           "networks", "preset",
            "CHECKPOINT_FILE", "CURVES_FILE", "evaluate", "train"]

@@ -14,9 +14,12 @@ from recorder import Scenario
 
 from ..bank import LIKELIHOODS
 from ..models import DRQN_HIDDEN, HEAD_HIDDEN, PREDICTOR_HIDDEN
+from ..shared import MODELS, shared_architecture
 from .explore import exploration_parts
 
 BLIND_AGENTS = ("explorer", "random", "planner")
+SHARED_DRQN_HIDDEN = 64  # LSTM width of a shared DRQN
+SHARED_PREDICTOR_HIDDEN = 128  # LSTM width of shared predictors
 
 
 @dataclass(frozen=True)
@@ -25,6 +28,11 @@ class DRQNConfig:
 
     hidden: int = DRQN_HIDDEN
     """LSTM width"""
+    model: str = "members"
+    """members (one DRQN per θ, an ensemble) or shared (one DRQN for every θ, conditioned on θ's cell
+    options: :mod:`inference.shared`)"""
+    shared_hidden: int = SHARED_DRQN_HIDDEN
+    """LSTM width of the shared DRQN (``model`` shared; it serves every θ, so it is wider)"""
     iterations: int = 0
     """collect-then-learn iterations (0: derived from the scenario, see :func:`resolve`)"""
     iterations_per_state_step: float = 0.08
@@ -101,6 +109,11 @@ class PredictorConfig:
 
     hidden: int = PREDICTOR_HIDDEN
     """LSTM width (the blind predictor's too)"""
+    model: str = "members"
+    """members (one predictor per θ) or shared (one for every θ, conditioned on θ's cell options), the
+    blind predictor's too"""
+    shared_hidden: int = SHARED_PREDICTOR_HIDDEN
+    """LSTM width of the shared predictors (``model`` shared)"""
     episodes: int = 800
     """trajectories of π_θ per θ"""
     steps: int = 600
@@ -163,8 +176,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
-        positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "replay_episodes"),
-                    "predictor": ("episodes", "steps", "batch"), "blind": ("episodes", "steps"),
+        positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "replay_episodes", "shared_hidden"),
+                    "predictor": ("episodes", "steps", "batch", "shared_hidden"), "blind": ("episodes", "steps"),
                     "schedule": ("eval_episodes",)}
         for group, names in positive.items():
             for name in names:
@@ -174,6 +187,9 @@ class TrainConfig:
             if getattr(self.drqn, name) < 0:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
+        for group in ("drqn", "predictor"):
+            if getattr(self, group).model not in MODELS:
+                raise ValueError(f"{group}.model must be one of {', '.join(MODELS)}, got {getattr(self, group).model!r}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:
@@ -210,6 +226,18 @@ def demonstrations(n: int) -> dict:
     return {"demo_episodes": n, "pretrain_episodes": 16 * n}
 
 
+def networks(kind: str) -> dict:
+    """Overrides for the networks ``kind``: ``members`` (one DRQN and predictor pair per θ, as the presets
+    have them) or ``shared`` (one DRQN and one predictor pair for every θ, conditioned on θ's cells:
+    :mod:`inference.shared`), which replay 4 episodes per θ per gradient step instead of 8 and 16:
+    what one θ's episodes teach serves every θ."""
+    if kind not in MODELS:
+        raise ValueError(f"networks must be one of {', '.join(MODELS)}, got {kind!r}")
+    if kind == "members":
+        return {"drqn": {"model": "members"}, "predictor": {"model": "members"}}
+    return {"drqn": {"model": "shared", "batch_episodes": 4}, "predictor": {"model": "shared", "batch": 4}}
+
+
 def preset(name: str, **overrides) -> TrainConfig:
     """The preset ``name`` (quick or full) with ``overrides`` applied (see :meth:`TrainConfig.replace`)."""
     if name not in PRESETS:
@@ -218,9 +246,14 @@ def preset(name: str, **overrides) -> TrainConfig:
 
 
 def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
-    """The bank's architecture record (see :func:`inference.bank.build_models`)."""
-    return {"n_theta": scenario.n_theta, "n_cells": scenario.world.n_free, "hidden": config.drqn.hidden,
-            "head_hidden": config.head_hidden, "predictor_hidden": config.predictor.hidden}
+    """The bank's architecture record (see :func:`inference.bank.build_models`; with a shared network,
+    :func:`inference.shared.build_bank_models`, and the widths are the shared ones)."""
+    d, p = config.drqn, config.predictor
+    return {"n_theta": scenario.n_theta, "n_cells": scenario.world.n_free,
+            "hidden": d.shared_hidden if d.model == "shared" else d.hidden,
+            "head_hidden": config.head_hidden,
+            "predictor_hidden": p.shared_hidden if p.model == "shared" else p.hidden,
+            **shared_architecture(scenario, d.model, p.model)}
 
 
 def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:

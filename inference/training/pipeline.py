@@ -37,6 +37,7 @@ from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch
                     write_model_files)
 from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal
+from ..shared import build_bank_models, is_shared
 from . import episodes as E
 from .config import TrainConfig, architecture, resolve, resolved_config
 from .draws import MemberDraws
@@ -77,6 +78,10 @@ class _Run:
         self.eta = self.resolved["eta"]
         self.arch = architecture(scenario, config)
         self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed, members=self.members)
+        if "drqn_model" in self.arch:  # a network shared by every θ (inference.shared)
+            if not self.whole:
+                raise ValueError("a shared network serves every θ: it cannot be trained in θ groups (members)")
+            self.drqn, self.predictor, self.blind = build_bank_models(self.arch, scenario, seed=config.seed)
         self.target = copy.deepcopy(self.drqn).requires_grad_(False)
         self.learner = QLearner(self.drqn, self.target, config.drqn, scenario.gamma)
         cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
@@ -266,6 +271,10 @@ class _Run:
             self.best = best  # checkpointed with the round, so a resumed round compares against it
             self._iterate(cfg.iterations + r * n_extra, n_extra)
             ratio, now = self._greedy_ratio(), self._snapshot()
+            if is_shared(self.drqn):  # one network for every θ: keep the version better over all θ
+                if _shared_score(ratio, cfg.min_return_ratio) > _shared_score(best["ratio"], cfg.min_return_ratio):
+                    best = {"ratio": ratio, **now}
+                continue
             better = (best["ratio"] < cfg.min_return_ratio) & (ratio > best["ratio"])
             best = {"ratio": torch.where(better, ratio, best["ratio"]),
                     **{k: {n: torch.where(better.view(-1, *[1] * (v.dim() - 1)), now[k][n], v)
@@ -312,6 +321,12 @@ class _Run:
                                 end=f"{losses['predictor_end_bce'].mean():.3f}")
                 self.checkpoint()
         fit.model.eval().requires_grad_(False)
+
+
+def _shared_score(ratio: torch.Tensor, bar: float) -> tuple[int, float]:
+    """How good a shared DRQN's version is over all θ: the number of θ at or above ``bar`` of the
+    planner's return, then the mean ratio (capped at 1)."""
+    return int((ratio >= bar).sum()), float(ratio.clamp(max=1.0).mean())
 
 
 def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed: int, first: int = E.EVAL,

@@ -1,0 +1,279 @@
+"""Models shared across configurations: one network for every θ, conditioned on θ's cell options.
+
+A per-θ ensemble (:mod:`inference.models`) has Θ copies of every parameter; here every parameter is
+shared and θ enters as a feature vector c_θ, the one-hot of each uncertain cell's option
+(:func:`theta_features`, [Θ, C], C = Σ options). c_θ is added, through a learned map, to the LSTM's
+gate inputs at every step and to every head layer's bias:
+
+    gates_k = W_x[z_k] + W_h h_k-1 + b + c_θ W_c        (the recurrence sees θ at every step)
+    layer(x) = x W + b + c_θ U
+
+so the number of parameters does not grow with Θ, and what is learned in one θ (how to walk the
+maze, what an observation means) serves every θ.
+
+The interfaces are the ensembles' (``forward(z [Θ, B, T], state) -> (out [Θ, B, T, ...], state)``,
+the predictor's ``heads`` / ``end_logit`` / ``initial_summary``), so training runs unchanged. Since θ
+enters only additively, :meth:`SharedDRQN.as_members` / :meth:`SharedPredictor.as_members` give the
+per-θ ensemble that computes exactly the same function (c_θ W_c folded into member θ's biases): a
+loaded shared bank is served by the same batched filter as a per-θ one.
+
+A bank records which kind each network is in its ``architecture`` (``drqn_model``,
+``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
+``theta_features`` (C); :func:`check_architecture` checks both on load.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from recorder import Scenario
+
+from .models import DRQN, N_ACTIONS, LSTMState, Predictor
+
+MODELS = ("members", "shared")
+"""kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
+
+
+def theta_features(scenario: Scenario) -> torch.Tensor:
+    """c_θ of every configuration [Θ, C]: for each uncertain cell (ascending label), the one-hot of its
+    option in θ (C = Σ options over the cells)."""
+    digits = torch.from_numpy(scenario.digits_table)  # [Θ, cells]
+    return torch.cat([F.one_hot(digits[:, j], radix).float() for j, radix in enumerate(scenario.radices)], dim=1)
+
+
+def _uniform(generator: torch.Generator, shape: tuple[int, ...], bound: float) -> nn.Parameter:
+    return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
+
+
+class SharedLSTM(nn.Module):
+    """One single-layer LSTM over a discrete input 0..n_inputs-1 for every θ, θ's features c_θ added to
+    the gate inputs at every step. Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`."""
+
+    def __init__(self, n_features: int, n_inputs: int, hidden: int, generator: torch.Generator):
+        super().__init__()
+        bound = 1.0 / math.sqrt(hidden)
+        self.hidden = hidden
+        self.w_x = _uniform(generator, (n_inputs, 4 * hidden), bound)  # W_ih^T rows
+        self.w_c = _uniform(generator, (n_features, 4 * hidden), bound)
+        self.w_h = _uniform(generator, (hidden, 4 * hidden), bound)  # W_hh^T
+        bias = _uniform(generator, (1, 4 * hidden), bound)
+        with torch.no_grad():
+            bias[:, hidden: 2 * hidden] += 1.0  # forget gate starts open
+        self.bias = bias
+
+    def theta_bias(self, features: torch.Tensor) -> torch.Tensor:
+        """b + c_θ W_c of every θ, [Θ, 4H]."""
+        return torch.addmm(self.bias, features, self.w_c)
+
+    def forward(self, z: torch.Tensor, features: torch.Tensor,
+                state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T] long, ``features`` [Θ, C]; returns (hidden outputs [Θ, B, T, H], final state)."""
+        n, b, t = z.shape
+        hd = self.hidden
+        if state is None:
+            h, c = torch.zeros(n * b, hd), torch.zeros(n * b, hd)
+        else:
+            h, c = (s.reshape(n * b, hd) for s in state)
+        gx = F.embedding(z, self.w_x) + self.theta_bias(features)[:, None, None]  # [Θ, B, T, 4H]
+        gx = gx.reshape(n * b, t, 4 * hd)
+        outs = []
+        for gx_k in gx.unbind(1):
+            g = torch.addmm(gx_k, h, self.w_h)  # [Θ·B, 4H]: one matmul for every θ
+            s = torch.sigmoid(g)
+            c = s[:, hd: 2 * hd] * c + s[:, :hd] * torch.tanh(g[:, 2 * hd: 3 * hd])
+            h = s[:, 3 * hd:] * torch.tanh(c)
+            outs.append(h)
+        return torch.stack(outs, dim=1).reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
+
+    def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The state dict of the equivalent :class:`~inference.models.EnsembleLSTM` of Θ members."""
+        n = features.shape[0]
+        return {"w_x": self.w_x.detach().expand(n, -1, -1).clone(), "w_h": self.w_h.detach().expand(n, -1, -1).clone(),
+                "bias": self.theta_bias(features).detach()[:, None].clone()}
+
+
+class SharedLinear(nn.Module):
+    """One affine map for every θ, c_θ U added to the bias: x [Θ, ..., in] -> [Θ, ..., out]."""
+
+    def __init__(self, n_features: int, n_in: int, n_out: int, generator: torch.Generator):
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)
+        self.weight = _uniform(generator, (n_in, n_out), bound)
+        self.w_c = _uniform(generator, (n_features, n_out), bound)
+        self.bias = _uniform(generator, (1, n_out), bound)
+
+    def theta_bias(self, features: torch.Tensor) -> torch.Tensor:
+        """b + c_θ U of every θ, [Θ, out]."""
+        return torch.addmm(self.bias, features, self.w_c)
+
+    def forward(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
+        return (x @ self.weight) + bias
+
+    def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The state dict of the equivalent :class:`~inference.models.EnsembleLinear` of Θ members."""
+        n = features.shape[0]
+        return {"weight": self.weight.detach().expand(n, -1, -1).clone(),
+                "bias": self.theta_bias(features).detach()[:, None].clone()}
+
+
+class _Conditioned(nn.Module):
+    """A shared network that holds the features c_θ [Θ, C] of the configurations it serves (a buffer
+    rebuilt from the scenario, not saved: the bank's θ order fixes it)."""
+
+    def __init__(self, features: torch.Tensor):
+        super().__init__()
+        self.register_buffer("features", features.float().clone(), persistent=False)
+
+    @property
+    def n_theta(self) -> int:
+        return self.features.shape[0]
+
+    def _check(self, z: torch.Tensor) -> None:
+        if z.shape[0] != self.n_theta:
+            raise ValueError(f"a shared model serves its {self.n_theta} configurations in order; got a leading "
+                             f"axis of {z.shape[0]}")
+
+    def _member_dict(self, parts: dict[str, nn.Module]) -> dict[str, torch.Tensor]:
+        return {f"{name}.{k}": v for name, part in parts.items() for k, v in part.member_state(self.features).items()}
+
+
+class SharedDRQN(_Conditioned):
+    """Behaviour model (II) shared by every θ: Q(h_k, c_θ, a)."""
+
+    shared = True
+
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+        super().__init__(features)
+        g = torch.Generator().manual_seed(seed)
+        c = features.shape[1]
+        self.n_cells, self.head_hidden = n_cells, head_hidden
+        self.lstm = SharedLSTM(c, n_cells, hidden, g)
+        self.fc = SharedLinear(c, hidden, head_hidden, g)
+        self.q = SharedLinear(c, head_hidden, N_ACTIONS, g)
+
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state)."""
+        self._check(z)
+        h, state = self.lstm(z, self.features, state)
+        return self.q(torch.relu(self.fc(h, self.features)), self.features), state
+
+    def as_members(self) -> DRQN:
+        """The per-θ :class:`~inference.models.DRQN` ensemble computing the same Q (eval mode, no grad)."""
+        out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden)
+        out.load_state_dict(self._member_dict({"lstm": self.lstm, "fc": self.fc, "q": self.q}))
+        return out.eval().requires_grad_(False)
+
+
+class SharedPredictor(_Conditioned):
+    """Prediction model (I) shared by every θ: F(Z_0:r-1, a_r-1, c_θ), the heads of
+    :class:`~inference.models.Predictor` (categorical, eq. 11's mean, the end)."""
+
+    shared = True
+
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+        super().__init__(features)
+        g = torch.Generator().manual_seed(seed + 1)
+        c = features.shape[1]
+        self.n_cells, self.head_hidden = n_cells, head_hidden
+        self.lstm = SharedLSTM(c, n_cells, hidden, g)
+        self.fc = SharedLinear(c, hidden, head_hidden, g)
+        self.action_embedding = _uniform(g, (N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
+        self.categorical = SharedLinear(c, head_hidden, n_cells, g)
+        self.mean = SharedLinear(c, head_hidden, 2, g)
+        self.end_fc = SharedLinear(c, hidden, head_hidden, g)
+        self.end = SharedLinear(c, head_hidden, 1, g)
+
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
+        self._check(z)
+        return self.lstm(z, self.features, state)
+
+    def initial_summary(self, batch: int) -> torch.Tensor:
+        """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
+        return torch.zeros(self.n_theta, batch, 1, self.lstm.hidden)
+
+    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`inference.models.Predictor.heads`: (categorical logits [..., F], expected (row, col) [..., 2])."""
+        base = self.fc(h, self.features)  # [Θ, B, T, D]
+        if actions is None:  # every action slot: [Θ, B, T, A+1, D]
+            x = torch.relu(base[..., None, :] + self.action_embedding)
+        else:
+            x = torch.relu(base + self.action_embedding[actions])
+        return self.categorical(x, self.features), self.mean(x, self.features)
+
+    def end_logit(self, h: torch.Tensor) -> torch.Tensor:
+        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
+        return self.end(torch.relu(self.end_fc(h, self.features)), self.features)[..., 0]
+
+    def as_members(self) -> Predictor:
+        """The per-θ :class:`~inference.models.Predictor` ensemble computing the same predictions."""
+        out = Predictor(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden)
+        state = self._member_dict({name: getattr(self, name) for name in ("lstm", "fc", "categorical", "mean",
+                                                                          "end_fc", "end")})
+        state["action_embedding"] = self.action_embedding.detach().expand(self.n_theta, -1, -1).clone()
+        out.load_state_dict(state)
+        return out.eval().requires_grad_(False)
+
+
+def is_shared(module: nn.Module) -> bool:
+    """Whether ``module`` is a shared (θ-conditioned) network rather than a per-θ ensemble."""
+    return bool(getattr(module, "shared", False))
+
+
+def model_kinds(architecture: dict) -> tuple[str, str]:
+    """(DRQN kind, predictors' kind) of a bank's architecture record; ``members`` where not recorded."""
+    return architecture.get("drqn_model", "members"), architecture.get("predictor_model", "members")
+
+
+def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str) -> dict:
+    """The architecture fields a bank with a shared network adds (none for per-θ members only)."""
+    if (drqn_model, predictor_model) == ("members", "members"):
+        return {}
+    return {"drqn_model": drqn_model, "predictor_model": predictor_model,
+            "theta_features": int(sum(scenario.radices))}
+
+
+def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, error: type[Exception]) -> None:
+    """The shared-model fields of a bank's ``architecture``: each kind one of :data:`MODELS`, and with a
+    shared network ``theta_features`` equal to the scenario's C; an ``error`` naming file and field."""
+    for key in ("drqn_model", "predictor_model"):
+        if key in architecture and architecture[key] not in MODELS:
+            raise error(f"{meta_path}: field 'architecture.{key}' is {architecture[key]!r}, expected one of "
+                        f"{', '.join(MODELS)}")
+    if "shared" in model_kinds(architecture):
+        expected = int(sum(scenario.radices))
+        value = architecture.get("theta_features")
+        if isinstance(value, bool) or value != expected:
+            raise error(f"{meta_path}: field 'architecture.theta_features' is {value!r}; scenario {scenario.name!r} "
+                        f"has {expected} cell options (a shared model is conditioned on them)")
+
+
+def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> tuple[nn.Module, nn.Module, nn.Module]:
+    """Fresh DRQN, predictor and blind predictor of a bank's ``architecture``: the per-θ ensembles of
+    :func:`inference.bank.build_models`, with the networks recorded as ``shared`` replaced by
+    :class:`SharedDRQN` / :class:`SharedPredictor` over ``scenario``'s θ features."""
+    from .bank import build_models
+
+    a = architecture
+    drqn, predictor, blind = build_models(a, seed=seed)
+    drqn_kind, predictor_kind = model_kinds(a)
+    if "shared" in (drqn_kind, predictor_kind):
+        features = theta_features(scenario)
+        if drqn_kind == "shared":
+            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed)
+        if predictor_kind == "shared":
+            predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed)
+            blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2)
+    return drqn, predictor, blind
+
+
+def as_members(module: nn.Module) -> nn.Module:
+    """``module`` as a per-θ ensemble (a shared network's equivalent one; an ensemble itself)."""
+    return module.as_members() if is_shared(module) else module

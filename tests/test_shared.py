@@ -1,0 +1,190 @@
+"""Networks shared by every configuration θ (inference.shared): a per-θ reference, the member form a
+bank is served in, training with the quick preset, shared banks on disk and through `percept infer`."""
+
+import json
+import shutil
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+from torch import nn
+
+from inference.bank import META_FILE, BankError, load_bank
+from inference.methods import make_method
+from inference.models import NO_ACTION
+from inference.shared import SharedDRQN, SharedPredictor, theta_features
+from inference.training import demonstrations, networks, preset, train
+from recorder import make_agent, parse_scenario, read, record
+
+from conftest import TINY
+from test_learned import TINY_EXIT
+
+
+def reference_lstm(lstm, features: torch.Tensor, theta: int, z: torch.Tensor) -> torch.Tensor:
+    """The shared LSTM for configuration ``theta`` as a plain nn.LSTM whose input is the one-hot of the
+    observed cell with c_θ appended at every step."""
+    n_in, four_h = lstm.w_x.shape
+    ref = nn.LSTM(n_in + features.shape[1], four_h // 4, batch_first=True)
+    with torch.no_grad():
+        ref.weight_ih_l0.copy_(torch.cat([lstm.w_x, lstm.w_c]).T)
+        ref.weight_hh_l0.copy_(lstm.w_h.T)
+        ref.bias_ih_l0.copy_(lstm.bias[0])
+        ref.bias_hh_l0.zero_()
+    one_hot = nn.functional.one_hot(z, n_in).float()  # [B, T, F]
+    x = torch.cat([one_hot, features[theta].expand(*z.shape, -1)], dim=-1)
+    return ref(x)[0]
+
+
+def linear(layer, features, theta, x):
+    return x @ layer.weight + layer.bias[0] + features[theta] @ layer.w_c
+
+
+def test_theta_features_are_the_cells_one_hot(tiny):
+    """c_θ has one 1 per uncertain cell, at that cell's option in θ, and tells every θ apart."""
+    f = theta_features(tiny)
+    assert f.shape == (tiny.n_theta, sum(tiny.radices))
+    assert torch.equal(f.sum(1), torch.full((tiny.n_theta,), float(len(tiny.cells))))
+    assert len({tuple(row.tolist()) for row in f}) == tiny.n_theta
+    for theta in range(tiny.n_theta):
+        offset = 0
+        for (label, options), digit in zip(tiny.cells, tiny.theta_digits(theta), strict=True):
+            assert f[theta, offset + digit] == 1 and options[digit] == tiny.theta_cells(theta)[label]
+            offset += len(options)
+
+
+def test_shared_models_match_a_per_theta_reference_and_their_member_form(tiny):
+    """The shared DRQN and predictor equal, in every θ, a plain nn.LSTM over (one-hot cell, c_θ) and
+    linear layers with c_θ in their bias; their per-θ ensemble form (what a loaded bank serves) gives
+    the same outputs; an explicit state carries over between calls."""
+    f = theta_features(tiny)
+    n, b, t, n_cells = tiny.n_theta, 2, 5, 7
+    drqn, pred = SharedDRQN(f, n_cells, hidden=8, head_hidden=6, seed=3), SharedPredictor(f, n_cells, 8, 6, seed=3)
+    z = torch.randint(0, n_cells, (n, b, t), generator=torch.Generator().manual_seed(0))
+    actions = torch.randint(0, 4, (n, b, t), generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        q, _ = drqn(z)
+        h, _ = pred(z)
+        logits, mean = pred.heads(h, actions)
+        logits_all, _ = pred.heads(h)
+        end = pred.end_logit(h)
+        for m in range(n):
+            hq = reference_lstm(drqn.lstm, f, m, z[m])
+            ref_q = linear(drqn.q, f, m, torch.relu(linear(drqn.fc, f, m, hq)))
+            assert torch.allclose(q[m], ref_q, atol=1e-5)
+            hp = reference_lstm(pred.lstm, f, m, z[m])
+            assert torch.allclose(h[m], hp, atol=1e-5)
+            feat = torch.relu(linear(pred.fc, f, m, hp) + pred.action_embedding[actions[m]])
+            assert torch.allclose(logits[m], linear(pred.categorical, f, m, feat), atol=1e-5)
+            assert torch.allclose(mean[m], linear(pred.mean, f, m, feat), atol=1e-5)
+            ref_end = linear(pred.end, f, m, torch.relu(linear(pred.end_fc, f, m, hp)))[..., 0]
+            assert torch.allclose(end[m], ref_end, atol=1e-5)
+            feat_none = torch.relu(linear(pred.fc, f, m, hp) + pred.action_embedding[NO_ACTION])
+            assert torch.allclose(logits_all[m, :, :, NO_ACTION], linear(pred.categorical, f, m, feat_none), atol=1e-5)
+        q_half, state = drqn(z[:, :, :2])
+        q_rest, _ = drqn(z[:, :, 2:], state)
+        assert torch.allclose(torch.cat([q_half, q_rest], dim=2), q, atol=1e-6)
+        drqn_m, pred_m = drqn.as_members(), pred.as_members()
+        assert torch.allclose(drqn_m(z)[0], q, atol=1e-6)
+        h_m, _ = pred_m(z)
+        assert torch.allclose(h_m, h, atol=1e-6)
+        for a, b_ in zip(pred_m.heads(h_m, actions) + pred_m.heads(h_m), (logits, mean) + pred.heads(h), strict=True):
+            assert torch.allclose(a, b_, atol=1e-5)
+        assert torch.allclose(pred_m.end_logit(h_m), end, atol=1e-5)
+        assert torch.allclose(pred_m.heads(pred_m.initial_summary(b))[0], pred.heads(pred.initial_summary(b))[0],
+                              atol=1e-6)
+    with pytest.raises(ValueError, match="6 configurations"):
+        drqn(z[:3])
+
+
+def test_shared_parameters_do_not_grow_with_theta(tiny, rescue):
+    """A shared DRQN for 6 and for 32 configurations of the same widths differs only in the size of
+    c_θ's maps (the cells' options), not by a factor of Θ."""
+    sizes = [sum(p.numel() for p in SharedDRQN(theta_features(s), 30, 16, 16).parameters()) for s in (tiny, rescue)]
+    per_feature = 4 * 16 + 16 + 4  # a row of W_c in the LSTM, fc and q
+    assert sizes[1] - sizes[0] == (sum(rescue.radices) - sum(tiny.radices)) * per_feature
+
+
+@pytest.fixture(scope="module")
+def shared_bank(tmp_path_factory):
+    """The quick preset with shared networks on the tiny maze with time to come back, from reward alone."""
+    scenario = parse_scenario(TINY_EXIT, origin="tiny_exit.toml")
+    out = tmp_path_factory.mktemp("shared_bank") / "bank"
+    overrides = networks("shared")
+    overrides["drqn"] |= demonstrations(0)
+    train(scenario, out, preset("quick", seed=2, **overrides), progress=False)
+    return scenario, out
+
+
+def test_shared_quick_preset_reaches_the_exit_in_every_theta(shared_bank):
+    """One shared DRQN trained by the quick preset from reward alone reaches the exit (every injury
+    rescued, back at the start) with its greedy policy in most episodes of every θ; bank.json records
+    the shared architecture."""
+    scenario, out = shared_bank
+    meta = json.loads((out / META_FILE).read_text())
+    arch = meta["architecture"]
+    assert arch["drqn_model"] == arch["predictor_model"] == "shared"
+    assert arch["theta_features"] == sum(scenario.radices)
+    assert meta["train_config"]["drqn"]["model"] == "shared" and meta["train_config"]["drqn"]["demo_episodes"] == 0
+    terminated = np.array(meta["metrics"]["greedy_terminated_per_theta"])
+    assert terminated.shape == (scenario.n_theta,) and (terminated > 0.5).all(), terminated
+
+
+def test_shared_bank_replays_through_percept_infer(shared_bank, tmp_path):
+    """A shared bank loads, and `percept infer --method learned --bank` replays planner recordings with it:
+    normalised posteriors, the bank's sha256 in every row, and more weight on the true θ than the prior."""
+    from percept.cli import main
+
+    scenario, out = shared_bank
+    bank = load_bank(out, scenario)
+    assert bank.drqn.lstm.w_h.shape[0] == scenario.n_theta  # served as the per-θ ensemble it equals
+    paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), 4, 11, tmp_path / "rec",
+                   {"test": True})
+    assert main(["infer", str(tmp_path / "rec"), "--method", "learned", "--bank", str(out),
+                 "--out", str(tmp_path / "r.parquet")]) == 0
+    df = pl.read_parquet(tmp_path / "r.parquet")
+    assert df["recording"].n_unique() == len(paths)
+    assert set(df["bank_sha256"]) == {bank.meta["weights_sha256"]}
+    assert np.allclose(np.stack(df["posterior"].to_numpy()).sum(1), 1.0, atol=1e-6)
+    last = df.sort("step").group_by("recording").last()
+    assert last["p_true"].mean() > 1.0 / scenario.n_theta
+    method = make_method("learned", scenario, bank=out)
+    assert method.name == "learned" and read(paths[0]).scenario.sha256 == scenario.sha256
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("drqn_model", "mixture", "architecture.drqn_model"),
+    ("predictor_model", 3, "architecture.predictor_model"),
+    ("theta_features", 99, "architecture.theta_features"),
+])
+def test_bad_shared_architecture_is_an_error(shared_bank, tmp_path, field, value, message):
+    """A shared bank whose architecture record names an unknown kind of network or another number of
+    cell options fails to load with an error naming bank.json and the field."""
+    scenario, out = shared_bank
+    broken = tmp_path / "broken"
+    shutil.copytree(out, broken)
+    meta = json.loads((broken / META_FILE).read_text())
+    meta["architecture"][field] = value
+    (broken / META_FILE).write_text(json.dumps(meta))
+    with pytest.raises(BankError, match=f"bank.json: field '{message}'"):
+        load_bank(broken, scenario)
+
+
+def test_unknown_networks_are_an_error():
+    """A config naming an unknown kind of network is refused with the choices."""
+    with pytest.raises(ValueError, match="members, shared"):
+        preset("quick", drqn={"model": "pooled"})
+    with pytest.raises(ValueError, match="members, shared"):
+        networks("pooled")
+
+
+def test_train_command_with_shared_networks(tmp_path):
+    """`percept train --networks shared` writes a shared bank that `percept infer` can use."""
+    from percept.cli import main
+
+    scenario_file = tmp_path / "tiny.toml"
+    scenario_file.write_text(TINY)
+    out = tmp_path / "bank"
+    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "1",
+                 "--networks", "shared"]) == 0
+    assert load_bank(out, parse_scenario(TINY)).meta["architecture"]["drqn_model"] == "shared"
