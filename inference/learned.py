@@ -31,6 +31,7 @@ from recorder.env import sample_categorical
 from .bank import LIKELIHOODS, Bank, load_bank
 from .methods import register_method
 from .models import DRQN, N_ACTIONS, NO_ACTION, LSTMState, flush_denormal, take_members
+from .shared import as_members
 
 
 @dataclass(frozen=True)
@@ -264,7 +265,7 @@ class DrqnAgent:
         thetas = np.asarray(thetas, dtype=np.int64)
         n = len(thetas)
         shape, members = _member_layout(thetas, self.members)
-        model = self.model if members is None else take_members(self.model, torch.from_numpy(members))
+        model = self.model if members is None else take_members(as_members(self.model), torch.from_numpy(members))
         state = None
 
         def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:

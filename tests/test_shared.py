@@ -188,3 +188,19 @@ def test_train_command_with_shared_networks(tmp_path):
     assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "1",
                  "--networks", "shared"]) == 0
     assert load_bank(out, parse_scenario(TINY)).meta["architecture"]["drqn_model"] == "shared"
+
+
+def test_drqn_agent_on_a_shared_network_in_any_layout(tiny):
+    """A drqn agent driving a shared DRQN (as in training) acts the same in training's θ-major layout
+    and in any other order of θ (where the episodes run on the equivalent per-θ members)."""
+    from inference.learned import DrqnAgent
+
+    drqn = SharedDRQN(theta_features(tiny), tiny.world.n_free, 8, 8, seed=5).eval().requires_grad_(False)
+    agent = DrqnAgent(tiny, model=drqn, mode="greedy")
+    major = np.repeat(np.arange(tiny.n_theta), 2)
+    order = np.random.default_rng(0).permutation(len(major))
+    z = np.random.default_rng(1).integers(0, tiny.world.n_free, (4, len(major)))
+    act_major, act_any = agent.begin(major), agent.begin(major[order])
+    zeros, u = np.zeros(len(major), np.int64), np.full(len(major), 0.5)
+    for zk in z:
+        assert np.array_equal(act_major(zk, zeros, u)[order], act_any(zk[order], zeros, u))
