@@ -204,3 +204,16 @@ def test_drqn_agent_on_a_shared_network_in_any_layout(tiny):
     zeros, u = np.zeros(len(major), np.int64), np.full(len(major), 0.5)
     for zk in z:
         assert np.array_equal(act_major(zk, zeros, u)[order], act_any(zk[order], zeros, u))
+
+
+def test_train_command_refuses_shared_networks_in_groups(tmp_path, capsys):
+    """`percept train --networks shared --groups 2` is refused before training: one network cannot be
+    split into groups of θ."""
+    from percept.cli import main
+
+    scenario_file = tmp_path / "tiny.toml"
+    scenario_file.write_text(TINY)
+    assert main(["train", "--scenario", str(scenario_file), "--out", str(tmp_path / "bank"), "--preset", "quick",
+                 "--networks", "shared", "--groups", "2"]) == 2
+    assert "--networks shared" in capsys.readouterr().err
+    assert not (tmp_path / "bank" / META_FILE).exists()
