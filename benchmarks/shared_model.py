@@ -1,6 +1,7 @@
 """Per-θ members against one shared model (issue 10, "many configurations"): trains a bank with the
 networks of ``--model`` (members: one DRQN and predictor pair per θ; shared: one of each for every θ,
-conditioned on θ's cells, :func:`inference.training.networks`), then prints its wall
+conditioned on θ's cells; shared-drqn: the DRQN shared, the predictors per θ;
+:func:`inference.training.networks`), then prints its wall
 time, the greedy DRQN / planner return per θ (min, mean, θ below 0.9) and, on fresh planner
 recordings at a seed unused in training, the mean over steps 1..horizon of P(true θ) for ``exact``
 and ``learned`` and their ratio.
@@ -24,8 +25,8 @@ import torch
 from inference import run_batch
 from inference.bank import META_FILE
 from inference.methods import make_method
-from inference.shared import MODELS
 from inference.training import demonstrations, networks, preset, train
+from inference.training.config import NETWORKS
 from recorder import load_scenario, make_agent, read, record
 
 def mean_p_true(traces, horizon: int) -> float:
@@ -40,7 +41,7 @@ def mean_p_true(traces, horizon: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", choices=MODELS, default="shared")
+    parser.add_argument("--model", choices=NETWORKS, default="shared")
     parser.add_argument("--out", type=Path, required=True, help="bank folder to write (or read with --skip-train)")
     parser.add_argument("--scenario", default="rescue")
     parser.add_argument("--preset", default="full")

@@ -226,16 +226,20 @@ def demonstrations(n: int) -> dict:
     return {"demo_episodes": n, "pretrain_episodes": 16 * n}
 
 
+NETWORKS = ("members", "shared", "shared-drqn")
+
+
 def networks(kind: str) -> dict:
     """Overrides for the networks ``kind``: ``members`` (one DRQN and predictor pair per θ, as the presets
-    have them) or ``shared`` (one DRQN and one predictor pair for every θ, conditioned on θ's cells:
-    :mod:`inference.shared`), which replay 4 episodes per θ per gradient step instead of 8 and 16:
-    what one θ's episodes teach serves every θ."""
-    if kind not in MODELS:
-        raise ValueError(f"networks must be one of {', '.join(MODELS)}, got {kind!r}")
-    if kind == "members":
-        return {"drqn": {"model": "members"}, "predictor": {"model": "members"}}
-    return {"drqn": {"model": "shared", "batch_episodes": 4}, "predictor": {"model": "shared", "batch": 4}}
+    have them), ``shared`` (one DRQN and one predictor pair for every θ, conditioned on θ's cells:
+    :mod:`inference.shared`) or ``shared-drqn`` (the DRQN shared, the predictors per θ). A shared network
+    replays 4 episodes per θ per gradient step instead of 8 (DRQN) and 16 (predictors): what one θ's
+    episodes teach serves every θ."""
+    if kind not in NETWORKS:
+        raise ValueError(f"networks must be one of {', '.join(NETWORKS)}, got {kind!r}")
+    drqn = {"model": "shared", "batch_episodes": 4} if kind in ("shared", "shared-drqn") else {"model": "members"}
+    predictor = {"model": "shared", "batch": 4} if kind == "shared" else {"model": "members"}
+    return {"drqn": drqn, "predictor": predictor}
 
 
 def preset(name: str, **overrides) -> TrainConfig:

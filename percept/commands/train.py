@@ -34,9 +34,10 @@ class Config(ExecutorOptions):
     demos: int | None = None
     """planner episodes per θ added to the DRQN's replay each iteration (and 16 times as many seeding it);
     0: the DRQN learns from reward alone (default: the preset's, 2; recorded in bank.json either way)"""
-    networks: str = field(default="members", metadata={"choices": ("members", "shared")})
+    networks: str = field(default="members", metadata={"choices": ("members", "shared", "shared-drqn")})
     """members: one DRQN and predictor pair per θ; shared: one of each for every θ, conditioned on θ's cell
-    options (parameters and replayed episodes per step no longer grow with the number of θ)"""
+    options (parameters and replayed episodes per step no longer grow with the number of θ); shared-drqn:
+    the DRQN shared, the predictors per θ"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
     rrd: Path | None = None
@@ -97,9 +98,9 @@ def run(config: Config) -> int:
     several = len(scenarios) * len(config.seed) > 1
     jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
                 preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
-    if config.networks == "shared" and (len(jobs) > 1 or config.groups > 1 or config.executor != "local"):
-        raise CommandError("--networks shared trains one network for every θ in this process: train one scenario "
-                           "and seed, without --groups or --executor")
+    if config.networks != "members" and (len(jobs) > 1 or config.groups > 1 or config.executor != "local"):
+        raise CommandError(f"--networks {config.networks} trains one network for every θ in this process: train one "
+                           "scenario and seed, without --groups or --executor")
     try:
         banks = _train(config, jobs)
     except BankError as e:
@@ -128,7 +129,7 @@ def _summary(job: Job, out: Path, preset: str) -> None:
     n_demos = train_config.drqn.demo_episodes
     demos = f"{n_demos} planner demonstrations per θ per iteration" if n_demos else "no demonstrations"
     print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {preset}, seed "
-          f"{train_config.seed}, {train_config.drqn.model} networks, {demos}) to {out}/ "
+          f"{train_config.seed}, {train_config.drqn.model} DRQN, {train_config.predictor.model} predictors, {demos}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
     short = metrics["short_thetas"]
