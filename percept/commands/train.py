@@ -129,7 +129,8 @@ def _summary(job: Job, out: Path, preset: str) -> None:
     n_demos = train_config.drqn.demo_episodes
     demos = f"{n_demos} planner demonstrations per θ per iteration" if n_demos else "no demonstrations"
     print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {preset}, seed "
-          f"{train_config.seed}, {train_config.drqn.model} DRQN, {train_config.predictor.model} predictors, {demos}) to {out}/ "
+          f"{train_config.seed}, {train_config.drqn.model} DRQN, {train_config.predictor.model} predictors, "
+          f"{demos}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
     short = metrics["short_thetas"]
