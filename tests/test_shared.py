@@ -217,3 +217,19 @@ def test_train_command_refuses_shared_networks_in_groups(tmp_path, capsys):
                  "--networks", "shared", "--groups", "2"]) == 2
     assert "--networks shared" in capsys.readouterr().err
     assert not (tmp_path / "bank" / META_FILE).exists()
+
+
+def test_shared_drqn_with_per_theta_predictors(tiny, tiny_recordings, tmp_path):
+    """`shared-drqn`: the bank records a shared DRQN beside per-θ predictors, loads, and its learned
+    posteriors over planner recordings are normalised."""
+    from inference import run_batch
+
+    overrides = networks("shared-drqn")
+    overrides["drqn"] |= {"iterations": 4, "extra_rounds": 0}
+    overrides["predictor"] |= {"steps": 4}
+    train(tiny, tmp_path / "bank", preset("quick", seed=3, blind={"steps": 2}, **overrides), progress=False)
+    arch = json.loads((tmp_path / "bank" / META_FILE).read_text())["architecture"]
+    assert (arch["drqn_model"], arch["predictor_model"]) == ("shared", "members")
+    method = make_method("learned", tiny, bank=tmp_path / "bank")
+    for tr in run_batch(method, [read(p).without_ground_truth() for p in tiny_recordings[:6]]):
+        assert np.allclose(tr.posterior.sum(1), 1.0, atol=1e-6)
