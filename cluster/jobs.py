@@ -131,7 +131,7 @@ def train_sharded(executor, jobs: list[tuple[Scenario, Path, Any]], n_groups: in
                                            recorded_groups, theta_groups)
 
     t0 = time.perf_counter()
-    shards = []
+    shards, counts = [], []  # every job's groups, in job order; how many each job has
     for scenario, out, config in jobs:
         check_groupable(config)
         out = Path(out).resolve()
@@ -146,13 +146,14 @@ def train_sharded(executor, jobs: list[tuple[Scenario, Path, Any]], n_groups: in
                             f"not the {len(groups)} of --groups {n_groups}: resume without --groups, or train anew")
         record_groups(out, groups)
         shards += [(scenario, str(out), config, i, g) for i, g in enumerate(groups)]
+        counts.append(len(groups))
     names = sorted({s.name for s, *_ in jobs})
     done = executor.map(train_group, shards, desc=f"train {', '.join(names)} ({len(shards)} groups)",
                         weights=[len(s[-1]) for s in shards], attempts_dir=attempts_dir)
     wall = time.perf_counter() - t0
-    banks = []
-    for scenario, out, config in jobs:
-        out = Path(out).resolve()
-        parts = [Path(d["part"]) for s, d in zip(shards, done, strict=True) if s[1] == str(out)]
-        banks.append(merge_parts(scenario, out, parts, config, wall))
+    banks, first = [], 0
+    for (scenario, out, config), n in zip(jobs, counts, strict=True):
+        parts = [Path(d["part"]) for d in done[first: first + n]]
+        banks.append(merge_parts(scenario, Path(out).resolve(), parts, config, wall))
+        first += n
     return banks

@@ -17,7 +17,7 @@ from recorder import Scenario
 
 from ..bank import WEIGHTS_FILE, BankError, build_models, check_tensors, ensembles, read_model_files, save_bank
 from .config import TrainConfig, architecture, resolve, resolved_config
-from .pipeline import CURVES_FILE, PART_FILE, check_members, summarise
+from .pipeline import CURVES_FILE, PART_FILE, PHASES, check_members, summarise
 
 GROUPS_DIR = "groups"  # the parts, under the bank folder: groups/g000, groups/g001, ...
 GROUPS_FILE = "groups.json"  # the grouping of the run, beside the parts
@@ -94,7 +94,7 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
     import polars as pl
 
     config = resolve(scenario, config)
-    expected = resolved_config(scenario, config)
+    expected, arch = resolved_config(scenario, config), architecture(scenario, config)
     metas, tensors = [], []
     keys = None
     for folder in parts:
@@ -108,9 +108,11 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
             check_members(scenario, members)
         except ValueError as e:
             raise BankError(f"{meta_path}: field 'members': {e}") from None
-        check_tensors(t, weights, dict(ensembles(*build_models(architecture(scenario, config), members=members))))
+        check_tensors(t, weights, dict(ensembles(*build_models(arch, members=members))))
         per = meta["per_theta"]
-        if not isinstance(per, dict) or sorted(per) != (keys := sorted(per) if keys is None else keys) \
+        if keys is None and isinstance(per, dict):
+            keys = sorted(per)  # the first part's figures: every part must have the same
+        if not isinstance(per, dict) or sorted(per) != keys \
                 or any(not isinstance(v, list) or len(v) != len(members) for v in per.values()):
             raise BankError(f"{meta_path}: field 'per_theta' needs the same figures as the other parts, one per member")
         metas.append(meta)
@@ -120,7 +122,7 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
         raise BankError(f"{out}: the parts {', '.join(str(p) for p in parts)} do not hold every θ of "
                         f"{scenario.name!r} exactly once")
     order = torch.from_numpy(np.argsort(members, kind="stable"))
-    models = build_models(architecture(scenario, config))
+    models = build_models(arch)
     for prefix, module in ensembles(*models):
         module.load_state_dict({k: torch.cat([t[prefix + k] for t in tensors])[order]
                                 for k in module.state_dict()}, strict=True)
@@ -131,10 +133,9 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
                 "group_train_time_s": [round(float(m["train_time_s"]), 1) for m in metas]}
     curves = [pl.read_parquet(p / CURVES_FILE) for p in parts if (p / CURVES_FILE).is_file()]
     if curves:
-        phases = {name: i for i, name in enumerate(("drqn", "predictor", "blind"))}
+        phases = {name: i for i, name in enumerate(PHASES)}
         (pl.concat(curves, how="diagonal_relaxed")
          .sort(pl.col("phase").replace_strict(phases, return_dtype=pl.Int8), "step", "theta")
          .write_parquet(Path(out) / CURVES_FILE))
     return save_bank(out, scenario, *models, eta=expected["eta"], xi=config.xi, likelihood=config.likelihood,
-                     architecture=architecture(scenario, config), train_config=expected, seed=config.seed,
-                     metrics=metrics)
+                     architecture=arch, train_config=expected, seed=config.seed, metrics=metrics)

@@ -77,11 +77,12 @@ class _Run:
         self.resolved = resolved_config(scenario, config)
         self.eta = self.resolved["eta"]
         self.arch = architecture(scenario, config)
-        self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed, members=self.members)
         if "drqn_model" in self.arch:  # a network shared by every θ (inference.shared)
             if not self.whole:
                 raise ValueError("a shared network serves every θ: it cannot be trained in θ groups (members)")
             self.drqn, self.predictor, self.blind = build_bank_models(self.arch, scenario, seed=config.seed)
+        else:
+            self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed, members=self.members)
         self.target = copy.deepcopy(self.drqn).requires_grad_(False)
         self.learner = QLearner(self.drqn, self.target, config.drqn, scenario.gamma)
         cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
@@ -125,7 +126,7 @@ class _Run:
         if ck.get("config") != self.resolved:
             raise BankError(f"{path}: field 'config' differs from this run's config; resume with the same "
                             f"--preset and --seed")
-        if [int(t) for t in ck.get("members", range(self.scenario.n_theta))] != self.members.tolist():
+        if ck["members"].tolist() != self.members.tolist():  # every checkpoint of this format records them
             raise BankError(f"{path}: field 'members' differs from this run's configurations; resume with the same "
                             f"--groups")
         for name, module in self._modules().items():
