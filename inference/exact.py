@@ -55,13 +55,15 @@ class ExactMethod:
     """The exact Bayes filter under the planner model with Boltzmann parameter ``eta``
     (``behaviour="boltzmann"``), or with the person's actions uniform (``"uniform"``: η plays no part)."""
 
-    def __init__(self, scenario: Scenario, eta: float | None = None, behaviour: str = "boltzmann"):
+    def __init__(self, scenario: Scenario, eta: float | None = None, behaviour: str = "boltzmann",
+                 dtype: type = np.float32):
         if behaviour not in BEHAVIOURS:
             raise ValueError(f"--behaviour {behaviour!r}: choose one of {', '.join(BEHAVIOURS)}")
         self.scenario = scenario
         self.behaviour = behaviour
         self.name = "exact" if behaviour == "boltzmann" else "exact-blind"
         self.eta = scenario.eta if eta is None else float(eta)
+        self.dtype = dt = np.dtype(dtype)
         world = scenario.world
         n_theta, n_free = world.wall.shape
         n_masks = world.n_masks
@@ -110,7 +112,7 @@ class ExactMethod:
         stay = (move * (1.0 - opened)).sum(axis=3, keepdims=True)
         exits = np.concatenate([go, stay, np.zeros_like(stay)], axis=3)  # [Z, 5, K, E, Θ, M]
         exits *= self._live[:, None, :, None]
-        self._exit_rows = np.ascontiguousarray(exits.reshape(n_free * _N_SLOTS * k * _N_EXITS, n_theta, n_masks))
+        self._exit_rows = np.ascontiguousarray(exits.reshape(n_free * _N_SLOTS * k * _N_EXITS, n_theta, n_masks), dtype=dt)
 
         # routes: window slot j of z' gathers the exits (i, e) of z's window that land on window[z', j];
         # padding points at the zero exit of slot 0
@@ -123,6 +125,17 @@ class ExactMethod:
                     here = zz == z
                     route[z, z2, j, : here.sum()] = i[here] * _N_EXITS + e[here]
         self._route = route.reshape(n_free * n_free, k * _N_ROUTES)
+        # the same routes as a dense [K, K] per (z, z'): pair[z, z', j, i] the exit i·E + e of window cell i of z
+        # that lands on window cell j of z' (a cell is reached from another by one exit at most: a move lands on
+        # a neighbour, staying on the cell itself), or the zero exit i·E + 5 of cell i; the flow then multiplies
+        # alpha[i] broadcast over j instead of gathering it per route
+        pair = np.tile(np.arange(k) * _N_EXITS + _ZERO, (n_free, n_free, k, 1))
+        for z2 in range(n_free):
+            for j in np.flatnonzero(valid[z2]):
+                zz, i, e = np.nonzero(land == window[z2, j])
+                assert len(set(zip(zz.tolist(), i.tolist()))) == len(zz)  # one exit per (z, i) at most
+                pair[zz, z2, j, i] = i * _N_EXITS + e
+        self._pair = pair.reshape(n_free * n_free, k * k)
 
         # entering window[z', j]: (I) O(z' | p'), and rescue: where the cell is site b holding an injury
         # under θ, mask m' gathers m' and m' ^ b, and masks without the bit get nothing:
@@ -131,36 +144,39 @@ class ExactMethod:
         o = obs[:, cell, np.arange(n_free)[:, None]].transpose(1, 2, 0)[..., None] * valid[:, :, None, None]  # [Z, K, Θ, 1]
         bits = world.site_bit[:, cell].transpose(1, 2, 0)[..., None]  # [Z, K, Θ, 1]
         keep = (masks & bits) != 0  # [Z, K, Θ, M]
-        self._gain = np.where(bits != 0, keep, True) * o
+        self._gain = (np.where(bits != 0, keep, True) * o).astype(dt)
         self._rescue = []  # per site b: (the masks m' ^ b [M], readings z' whose window holds site b [Z], rescue_b)
         for b in (1 << np.arange(len(world.sites_rc))):
             rescue = np.where(bits == b, keep, False) * o
-            self._rescue.append((masks ^ b, rescue.any(axis=(1, 2, 3)), rescue))
+            self._rescue.append((masks ^ b, rescue.any(axis=(1, 2, 3)), rescue.astype(dt)))
         start_obs = obs[:, world.start, :].T[:, None, :] * (window == world.start)[:, :, None]  # [Z, K, Θ]
-        self._start_obs = np.ascontiguousarray(start_obs)
+        self._start_obs = np.ascontiguousarray(start_obs, dtype=dt)
+        self._pi_dt = self._pi.astype(dt)  # the behaviour model in the messages' precision, for action_probs
+        self._ones = np.ones(n_masks, dtype=dt)
 
     def start(self, z0: np.ndarray) -> tuple[ExactState, np.ndarray]:
         n_theta, n_masks, _ = self._n
         z0 = np.asarray(z0, dtype=np.int64)
-        alpha = np.zeros((len(z0), self._k, n_theta, n_masks))
+        alpha = np.zeros((len(z0), self._k, n_theta, n_masks), dtype=self.dtype)
         alpha[..., 0] = self._start_obs[z0]
         return self._normalise(alpha, z0)
 
     def _normalise(self, alpha: np.ndarray, z: np.ndarray) -> tuple[ExactState, np.ndarray]:
+        """Normalise in place per (recording, θ); the normalisers' logs [R, Θ] come back in float64."""
         mass = alpha.sum(axis=1)  # [R, Θ, M]
-        c = mass @ np.ones(alpha.shape[3])  # [R, Θ]
+        c = mass @ self._ones  # [R, Θ]
         with np.errstate(divide="ignore"):
             inv = 1.0 / np.where(c > 0, c, np.inf)
             alpha *= inv[:, None, :, None]
             mass *= inv[:, :, None]
-            ll = np.log(c)  # [R, Θ]
+            ll = np.log(c, dtype=np.float64)  # [R, Θ]
         return ExactState(alpha, z, mass), ll
 
     def _terminal(self, state: ExactState) -> np.ndarray:
         """The mass [R, Θ] on the terminal state (start cell, every injury of θ rescued)."""
         slot = self._start_slot[state.z]  # [R], -1 where the start is outside the window
         rows = np.flatnonzero(slot >= 0)
-        out = np.zeros(state.mass.shape[:2])
+        out = np.zeros(state.mass.shape[:2], dtype=state.mass.dtype)
         out[rows] = state.alpha[rows[:, None], slot[rows, None], self._theta[None], self._full[None]]
         return out
 
@@ -168,17 +184,18 @@ class ExactMethod:
         r, k, n_theta, n_masks = state.alpha.shape
         z, z_next = state.z, np.asarray(z_next, dtype=np.int64)
         slot = z * _N_SLOTS + (_N_SLOTS - 1 if action is None else np.asarray(action, dtype=np.int64))
-        route = self._route[z * self._n[2] + z_next]  # [R, K·S] exits (i, e) landing on each next window slot
-        exits = (slot * (k * _N_EXITS))[:, None] + route  # rows of the exit table
+        # rows of the exit table: [R, K·K], window cell j of z' from window cell i of z
+        exits = (slot * (k * _N_EXITS))[:, None] + self._pair[z * self._n[2] + z_next]
         alpha = np.empty_like(state.alpha)
+        flow = np.empty((_CHUNK * k * k, n_theta, n_masks), dtype=alpha.dtype)
         for lo in range(0, r, _CHUNK):  # chunks of recordings whose arrays stay in cache
             rows = slice(lo, lo + _CHUNK)
-            n = len(route[rows])
-            src = (np.arange(n) * k)[:, None] + route[rows] // _N_EXITS  # the window cell i of each route
-            # (II) and the move: the mass each route carries, [n, K, S, Θ, M]
-            flow = self._exit_rows[exits[rows].ravel()]
-            flow *= state.alpha[rows].reshape(n * k, n_theta, n_masks)[src.ravel()]
-            pre = flow.reshape(n, k, _N_ROUTES, n_theta, n_masks).sum(axis=2)  # landing in the next window
+            ex = exits[rows].ravel()
+            n = len(ex) // (k * k)
+            # (II) and the move: the mass each (j, i) pair carries, [n, K, K, Θ, M], summed over i
+            f = np.take(self._exit_rows, ex, axis=0, out=flow[: len(ex)]).reshape(n, k, k, n_theta, n_masks)
+            f *= state.alpha[rows, None]
+            pre = f.sum(axis=2)  # landing in the next window
             # (I) O(z_{k+1} | p') and rescue
             zn = z_next[rows]
             out = np.multiply(pre, self._gain[zn], out=alpha[rows])
@@ -191,12 +208,12 @@ class ExactMethod:
     def action_probs(self, state: ExactState) -> np.ndarray:
         w = state.mass.copy()  # [R, Θ, M] the paths that have not ended
         w[:, self._theta, self._full] -= self._terminal(state)
-        tot = w @ np.ones(w.shape[2])
-        w = np.where(tot[..., None] > 0, w / np.where(tot > 0, tot, 1.0)[..., None], 1.0 / w.shape[2])
-        return np.einsum("rtm,rtma->rta", w, self._pi[state.z])
+        tot = w @ self._ones
+        w = np.where(tot[..., None] > 0, w / np.where(tot > 0, tot, 1.0)[..., None], w.dtype.type(1.0 / w.shape[2]))
+        return np.einsum("rtm,rtma->rta", w, self._pi_dt[state.z])
 
     def end(self, state: ExactState, terminated: np.ndarray) -> np.ndarray:
-        p_term = self._terminal(state)  # [R, Θ]
+        p_term = self._terminal(state).astype(np.float64)  # [R, Θ]
         with np.errstate(divide="ignore"):
             return np.log(np.where(terminated[:, None], p_term, 1.0 - p_term).clip(0.0, 1.0))
 

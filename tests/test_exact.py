@@ -2,6 +2,7 @@
 
 import itertools
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ from inference import ExactMethod, OnlineFilter, run_batch
 from recorder import read
 from recorder.agents import planner_q
 from recorder.agents import boltzmann
+
+SAMPLES = Path(__file__).resolve().parents[1] / "recordings" / "rescue-planner"
 
 
 def brute_force_likelihood(scenario, z, terminated_end=None, actions=None):
@@ -47,8 +50,9 @@ def brute_force_likelihood(scenario, z, terminated_end=None, actions=None):
 
 @pytest.mark.parametrize("length", [1, 2, 3])
 def test_matches_brute_force(tiny, tiny_recordings, length):
-    """Posterior and evidence agree with enumeration over all hidden paths to 1e-9 on a 3×3 maze."""
-    method = ExactMethod(tiny)
+    """Posterior and evidence agree with enumeration over all hidden paths to 1e-9 on a 3×3 maze (the
+    filter in float64; the float32 default is checked against it below)."""
+    method = ExactMethod(tiny, dtype=np.float64)
     for path in tiny_recordings[:6]:
         ep = read(path)
         z = tiny.world.index_of[ep.observations[: length + 1, 0], ep.observations[: length + 1, 1]]
@@ -63,7 +67,7 @@ def test_matches_brute_force(tiny, tiny_recordings, length):
 
 def test_end_and_actions_match_brute_force(tiny, tiny_recordings):
     """Conditioning on how the episode ended and on recorded actions matches enumeration too."""
-    method = ExactMethod(tiny)
+    method = ExactMethod(tiny, dtype=np.float64)
     checked = 0
     for path in tiny_recordings[:6]:
         full = read(path)
@@ -144,11 +148,28 @@ class DenseExact:
 @pytest.mark.parametrize("behaviour", ["boltzmann", "uniform"])
 @pytest.mark.parametrize("use_actions", [False, True])
 def test_sparse_window_equals_dense_reference(rescue, rescue_recordings, behaviour, use_actions):
-    """The windowed filter gives the dense recursion's posteriors, evidence and action predictions to 1e-9."""
+    """The windowed filter gives the dense recursion's posteriors, evidence and action predictions to 1e-9
+    (in float64)."""
     eps = [read(p) for p in rescue_recordings[:12]]
-    fast = run_batch(ExactMethod(rescue, behaviour=behaviour), eps, use_actions=use_actions, block_size=5)
+    fast = run_batch(ExactMethod(rescue, behaviour=behaviour, dtype=np.float64), eps, use_actions=use_actions,
+                     block_size=5)
     slow = run_batch(DenseExact(rescue, behaviour), eps, use_actions=use_actions)
     for a, b in zip(fast, slow):
         assert np.allclose(a.posterior, b.posterior, atol=1e-9, rtol=0)
         assert np.allclose(a.log_evidence, b.log_evidence, atol=1e-9, rtol=0)
         assert np.allclose(a.theta_action_probs, b.theta_action_probs, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("behaviour", ["boltzmann", "uniform"])
+@pytest.mark.parametrize("use_actions", [False, True])
+def test_float32_equals_float64(rescue, rescue_recordings, behaviour, use_actions):
+    """The default float32 messages give the float64 filter's posteriors and action predictions to 1e-5 and
+    its log evidence to 1e-4 (measured: 3e-7, 1.3e-7 and 2e-6 over ~50 steps; messages are normalised every
+    step, so float32 rounding adds ~1e-7 relative per step and only the float64 sums of the logs grow)."""
+    eps = [read(p) for p in rescue_recordings] + [read(p) for p in sorted(SAMPLES.glob("*.mcap"))]
+    f32 = run_batch(ExactMethod(rescue, behaviour=behaviour), eps, use_actions=use_actions)
+    f64 = run_batch(ExactMethod(rescue, behaviour=behaviour, dtype=np.float64), eps, use_actions=use_actions)
+    for a, b in zip(f32, f64):
+        assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
+        assert np.allclose(a.theta_action_probs, b.theta_action_probs, atol=1e-5, rtol=0)
+        assert np.allclose(a.log_evidence, b.log_evidence, atol=1e-4, rtol=0)
