@@ -151,8 +151,11 @@ class ExactMethod:
             self._rescue.append((masks ^ b, rescue.any(axis=(1, 2, 3)), rescue.astype(dt)))
         start_obs = obs[:, world.start, :].T[:, None, :] * (window == world.start)[:, :, None]  # [Z, K, Θ]
         self._start_obs = np.ascontiguousarray(start_obs, dtype=dt)
-        self._pi_dt = self._pi.astype(dt)  # the behaviour model in the messages' precision, for action_probs
+        # the behaviour model in the messages' precision for action_probs, [Z, Θ, A, M]: einsum's sum over a
+        # contiguous M runs ~2x faster than over M in [Z, Θ, M, A]
+        self._pi_dt = np.ascontiguousarray(self._pi.transpose(0, 1, 3, 2), dtype=dt)
         self._ones = np.ones(n_masks, dtype=dt)
+        self._live_dt = self._live.astype(dt)
 
     def start(self, z0: np.ndarray) -> tuple[ExactState, np.ndarray]:
         n_theta, n_masks, _ = self._n
@@ -187,15 +190,14 @@ class ExactMethod:
         # rows of the exit table: [R, K·K], window cell j of z' from window cell i of z
         exits = (slot * (k * _N_EXITS))[:, None] + self._pair[z * self._n[2] + z_next]
         alpha = np.empty_like(state.alpha)
-        flow = np.empty((_CHUNK * k * k, n_theta, n_masks), dtype=alpha.dtype)
+        tm = n_theta * n_masks
         for lo in range(0, r, _CHUNK):  # chunks of recordings whose arrays stay in cache
             rows = slice(lo, lo + _CHUNK)
-            ex = exits[rows].ravel()
-            n = len(ex) // (k * k)
-            # (II) and the move: the mass each (j, i) pair carries, [n, K, K, Θ, M], summed over i
-            f = np.take(self._exit_rows, ex, axis=0, out=flow[: len(ex)]).reshape(n, k, k, n_theta, n_masks)
-            f *= state.alpha[rows, None]
-            pre = f.sum(axis=2)  # landing in the next window
+            ex = exits[rows]
+            n = len(ex)
+            # (II) and the move: the mass each (j, i) pair carries, [n, K, K, Θ·M], summed over i
+            flow = self._exit_rows[ex.ravel()].reshape(n, k, k, tm)
+            pre = np.einsum("njix,nix->njx", flow, state.alpha[rows].reshape(n, k, tm)).reshape(n, k, n_theta, n_masks)
             # (I) O(z_{k+1} | p') and rescue
             zn = z_next[rows]
             out = np.multiply(pre, self._gain[zn], out=alpha[rows])
@@ -205,17 +207,22 @@ class ExactMethod:
                     out[i] += pre[i][..., flip] * rescue[zn[i]]
         return self._normalise(alpha, z_next)
 
+    def _live_mass(self, state: ExactState) -> np.ndarray:
+        """[R, Θ, M] the mass on states that have not ended, summed over the window directly: ``mass`` minus
+        the terminal mass cancels to rounding noise once nearly every path has ended (in float32 at ~1e-7)."""
+        return np.einsum("rktm,rktm->rtm", state.alpha, self._live_dt[state.z])
+
     def action_probs(self, state: ExactState) -> np.ndarray:
-        w = state.mass.copy()  # [R, Θ, M] the paths that have not ended
-        w[:, self._theta, self._full] -= self._terminal(state)
+        w = self._live_mass(state)  # [R, Θ, M] the paths that have not ended
         tot = w @ self._ones
         w = np.where(tot[..., None] > 0, w / np.where(tot > 0, tot, 1.0)[..., None], w.dtype.type(1.0 / w.shape[2]))
-        return np.einsum("rtm,rtma->rta", w, self._pi_dt[state.z])
+        return np.einsum("rtm,rtam->rta", w, self._pi_dt[state.z])
 
     def end(self, state: ExactState, terminated: np.ndarray) -> np.ndarray:
         p_term = self._terminal(state).astype(np.float64)  # [R, Θ]
+        p_live = self._live_mass(state).sum(axis=2, dtype=np.float64)  # 1 - p_term without the cancellation
         with np.errstate(divide="ignore"):
-            return np.log(np.where(terminated[:, None], p_term, 1.0 - p_term).clip(0.0, 1.0))
+            return np.log(np.where(terminated[:, None], p_term, p_live).clip(0.0, 1.0))
 
     def select(self, state: ExactState, rows) -> ExactState:
         return ExactState(state.alpha[rows], state.z[rows], state.mass[rows])

@@ -164,12 +164,14 @@ def test_sparse_window_equals_dense_reference(rescue, rescue_recordings, behavio
 @pytest.mark.parametrize("use_actions", [False, True])
 def test_float32_equals_float64(rescue, rescue_recordings, behaviour, use_actions):
     """The default float32 messages give the float64 filter's posteriors and action predictions to 1e-5 and
-    its log evidence to 1e-4 (measured: 3e-7, 1.3e-7 and 2e-6 over ~50 steps; messages are normalised every
-    step, so float32 rounding adds ~1e-7 relative per step and only the float64 sums of the logs grow)."""
+    its log evidence to 1e-4 (measured: 3e-7, 1.4e-7 and 3.5e-6 over ~50 steps; messages are normalised every
+    step, so float32 rounding adds ~1e-7 relative per step and only the float64 sums of the logs grow). Action
+    predictions are compared where an action follows (steps < T): after a terminal end the prediction is
+    conditioned on the episode not having ended, which can have probability below float32's range (~1e-40)."""
     eps = [read(p) for p in rescue_recordings] + [read(p) for p in sorted(SAMPLES.glob("*.mcap"))]
     f32 = run_batch(ExactMethod(rescue, behaviour=behaviour), eps, use_actions=use_actions)
     f64 = run_batch(ExactMethod(rescue, behaviour=behaviour, dtype=np.float64), eps, use_actions=use_actions)
     for a, b in zip(f32, f64):
         assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
-        assert np.allclose(a.theta_action_probs, b.theta_action_probs, atol=1e-5, rtol=0)
+        assert np.allclose(a.theta_action_probs[:-1], b.theta_action_probs[:-1], atol=1e-5, rtol=0)
         assert np.allclose(a.log_evidence, b.log_evidence, atol=1e-4, rtol=0)
