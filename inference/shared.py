@@ -25,8 +25,11 @@ A bank records which kind each network is in its ``architecture`` (``drqn_model`
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager, nullcontext
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -134,6 +137,17 @@ class _Conditioned(nn.Module):
     @property
     def n_theta(self) -> int:
         return self.features.shape[0]
+
+    @contextmanager
+    def serving(self, rows: np.ndarray) -> Iterator[None]:
+        """Within the block the network serves only its configurations ``rows`` (positions in its θ
+        order), in that order: a leading axis of ``len(rows)`` (training on a subset of θ per step)."""
+        full = self.features
+        self.features = full[torch.as_tensor(rows, dtype=torch.long)]
+        try:
+            yield
+        finally:
+            self.features = full
 
     def _check(self, z: torch.Tensor) -> None:
         if z.shape[0] != self.n_theta:
@@ -272,6 +286,16 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
             predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed)
             blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2)
     return drqn, predictor, blind
+
+
+def serving(modules: tuple[nn.Module, ...], rows: np.ndarray | None):
+    """A context in which the shared networks ``modules`` serve only their θ ``rows`` (None: all, as they are)."""
+    if rows is None:
+        return nullcontext()
+    stack = ExitStack()
+    for module in modules:
+        stack.enter_context(module.serving(rows))
+    return stack
 
 
 def as_members(module: nn.Module) -> nn.Module:

@@ -59,11 +59,12 @@ def tiny_recordings(tmp_path_factory, tiny) -> list[Path]:
 
 @pytest.fixture(scope="session")
 def tiny_bank(tmp_path_factory, tiny):
-    """A bank trained on the tiny scenario with the quick preset."""
-    from inference.training import preset, train
+    """A bank of per-θ members trained on the tiny scenario with the quick preset (the one run that θ
+    groups trained apart must equal)."""
+    from inference.training import networks, preset, train
 
     out = tmp_path_factory.mktemp("tiny_bank")
-    return train(tiny, out, preset("quick", seed=1), progress=False)
+    return train(tiny, out, preset("quick", seed=1, **networks("members")), progress=False)
 
 
 def rng(seed: int = 0) -> np.random.Generator:

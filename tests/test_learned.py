@@ -2,6 +2,7 @@
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,11 +13,13 @@ from inference import run_batch
 from inference.bank import META_FILE, WEIGHTS_FILE, BankError, load_bank
 from inference.methods import make_method
 from inference.models import DRQN, NO_ACTION, Predictor, take_members
-from inference.training import demonstrations, preset, train
+from inference.training import demonstrations, networks, preset, train
 from recorder import make_agent, parse_scenario, read, record
 from recorder.agents import boltzmann
 
 from conftest import TINY
+
+MEMBERS = networks("members")  # per-θ members: what θ groups trained apart must equal
 
 
 class ReferenceLSTM(nn.Module):
@@ -98,7 +101,8 @@ def test_quick_preset_learns_from_reward_alone(tmp_path):
     planner's return. (The quick preset's own 150 iterations sit at the edge: over seeds 0-6 the
     smallest per-θ share of exits ranged from 0 to 0.875; at 300 it was 0.94 for each of seeds 0-3.)"""
     scenario = parse_scenario(TINY_EXIT, origin="tiny_exit.toml")
-    config = preset("quick", seed=2, drqn=demonstrations(0) | {"min_iterations": 300, "max_iterations": 300},
+    config = preset("quick", seed=2, drqn=demonstrations(0) | {"model": "members", "min_iterations": 300,
+                                                              "max_iterations": 300},
                     schedule={"eval_episodes": 16})
     train(scenario, tmp_path / "bank", config, progress=False)
     meta = json.loads((tmp_path / "bank" / META_FILE).read_text())
@@ -152,7 +156,7 @@ def test_groups_train_the_members_of_one_run(tiny, tiny_bank, tmp_path):
     from cluster import LocalExecutor
     from cluster.jobs import train_sharded
 
-    out, = train_sharded(LocalExecutor(quiet=True), [(tiny, tmp_path / "grouped", preset("quick", seed=1))], 2)
+    out, = train_sharded(LocalExecutor(quiet=True), [(tiny, tmp_path / "grouped", preset("quick", seed=1, **MEMBERS))], 2)
     one, grouped = load_bank(tiny_bank, tiny), load_bank(out, tiny)
     for name in ("drqn", "predictor", "blind"):
         a, b = getattr(one, name).state_dict(), getattr(grouped, name).state_dict()
@@ -169,24 +173,24 @@ def test_groups_train_the_members_of_one_run(tiny, tiny_bank, tmp_path):
     for col in (c for c in c2.columns if c not in keys):
         assert both[col].equals(both[f"{col}_one"]), col
     # resumed: the recorded grouping and the finished parts are kept (nothing trains again)
-    again, = train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1))], resume=True)
+    again, = train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1, **MEMBERS))], resume=True)
     assert load_bank(again, tiny).meta["metrics"]["groups"] == 2
     with pytest.raises(BankError, match="trained 2 groups, not the 3 of --groups 3"):
-        train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1))], 3, resume=True)
+        train_sharded(LocalExecutor(quiet=True), [(tiny, out, preset("quick", seed=1, **MEMBERS))], 3, resume=True)
 
 
 def test_merging_parts_checks_them(tiny, tmp_path):
     """Parts that miss a θ, or come from another config, are refused by name."""
     from inference.training.groups import merge_parts, part_folder
 
-    config = preset("quick", seed=0, drqn={"iterations": 1, "pretrain_steps": 1, "extra_rounds": 0},
+    config = preset("quick", seed=0, drqn={"model": "members", "iterations": 1, "pretrain_steps": 1, "extra_rounds": 0},
                     predictor={"steps": 1, "episodes": 4}, blind={"steps": 1, "episodes": 4},
                     schedule={"eval_episodes": 2})
     part = train(tiny, part_folder(tmp_path, 0), config, progress=False, members=[0, 1, 2])
     with pytest.raises(BankError, match="every θ"):
         merge_parts(tiny, tmp_path, [part], config, 0.0)
     with pytest.raises(BankError, match="train_config"):
-        merge_parts(tiny, tmp_path, [part], preset("quick", seed=5), 0.0)
+        merge_parts(tiny, tmp_path, [part], preset("quick", seed=5, **MEMBERS), 0.0)
     with pytest.raises(ValueError, match="increasing θ indices"):
         train(tiny, tmp_path / "x", config, progress=False, members=[2, 1])
     import torch as _torch
@@ -201,14 +205,16 @@ def test_merging_parts_checks_them(tiny, tmp_path):
 
 def test_grouping_rules():
     """Groups hold two θ at least (a lone member is multiplied by another kernel), LSTM widths off the
-    vector alignment are refused for groups, and a resumed run keeps its recorded grouping."""
+    vector alignment and shared networks are refused for groups, and a resumed run keeps its recorded grouping."""
     from inference.training.groups import check_groupable, theta_groups
 
     assert theta_groups(6, 6) == [[0, 1], [2, 3], [4, 5]] and theta_groups(5, 9) == [[0, 1, 2], [3, 4]]
     assert theta_groups(1, 4) == [[0]] and theta_groups(7, 1) == [list(range(7))]
-    check_groupable(preset("quick"))
+    check_groupable(preset("quick", **MEMBERS))
+    with pytest.raises(ValueError, match="per-θ members: drqn.model is 'shared'"):
+        check_groupable(preset("quick"))
     with pytest.raises(ValueError, match="drqn.hidden to be a multiple of 32"):
-        check_groupable(preset("quick", drqn={"hidden": 12}))
+        check_groupable(preset("quick", drqn={"model": "members", "hidden": 12}, predictor={"model": "members"}))
 
 
 def test_restart_replays_its_prefix():
@@ -286,7 +292,7 @@ def test_bank_round_trip(tiny_bank, tiny, tmp_path):
     bank = load_bank(tiny_bank, tiny)
     copy = tmp_path / "copy"
     shutil.copytree(tiny_bank, copy)
-    train(tiny, copy, preset("quick", seed=1), resume=True, progress=False)
+    train(tiny, copy, preset("quick", seed=1, **MEMBERS), resume=True, progress=False)
     again = load_bank(copy, tiny)
     for a, b in zip(bank.drqn.state_dict().values(), again.drqn.state_dict().values(), strict=True):
         assert torch.equal(a, b)
@@ -440,3 +446,26 @@ def test_filter_equals_module_reference(tiny_bank, tiny, tiny_recordings, option
             assert np.allclose(a.posterior, b.posterior, atol=1e-4)
             assert np.allclose(a.log_evidence, b.log_evidence, atol=1e-4, rtol=1e-5)
             assert np.allclose(a.theta_action_probs, b.theta_action_probs, atol=1e-4)
+
+
+def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
+    """With two torch threads the blind predictor is fitted on a thread of its own beside the DRQN and
+    the predictor (each on one thread): weights and curves are bit-identical to a one-thread run."""
+    import polars as pl
+
+    config = preset("quick", seed=4, drqn={"iterations": 6, "extra_rounds": 0}, predictor={"steps": 6},
+                    blind={"steps": 40}, schedule={"checkpoint_every_s": 0.0})
+    threads = torch.get_num_threads()
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            train(tiny, tmp_path / str(n), config, progress=False)
+            assert torch.get_num_threads() == n
+    finally:
+        torch.set_num_threads(threads)
+    one, two = (load_bank(tmp_path / str(n), tiny) for n in (1, 2))
+    for a, b in ((one.drqn, two.drqn), (one.predictor, two.predictor), (one.blind, two.blind)):
+        sa, sb = a.state_dict(), b.state_dict()
+        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    curves = [pl.read_parquet(tmp_path / str(n) / "curves.parquet").sort("phase", "step", "theta") for n in (1, 2)]
+    assert curves[0].equals(curves[1]) and curves[0].filter(pl.col("phase") == "blind").height == 40 * tiny.n_theta

@@ -197,7 +197,8 @@ def test_a_killed_training_worker_resumes_its_group(cluster, tiny, tmp_path):
     from inference.training import preset, train
     from inference.training.groups import merge_parts, theta_groups
 
-    config = preset("quick", seed=3, drqn={"iterations": 8, "extra_rounds": 0}, predictor={"steps": 4},
+    config = preset("quick", seed=3, drqn={"model": "members", "iterations": 8, "extra_rounds": 0},
+                    predictor={"model": "members", "steps": 4},
                     blind={"steps": 4}, schedule={"checkpoint_every_s": 0.0})  # a checkpoint every iteration
     one = train(tiny, tmp_path / "one", config, progress=False)
     groups = [(tiny, str(tmp_path / "killed"), config, i, g) for i, g in enumerate(theta_groups(tiny.n_theta, 2))]

@@ -233,3 +233,88 @@ def test_shared_drqn_with_per_theta_predictors(tiny, tiny_recordings, tmp_path):
     method = make_method("learned", tiny, bank=tmp_path / "bank")
     for tr in run_batch(method, [read(p).without_ground_truth() for p in tiny_recordings[:6]]):
         assert np.allclose(tr.posterior.sum(1), 1.0, atol=1e-6)
+
+
+def test_theta_rows_cover_every_theta_once_per_epoch():
+    """A shared network's θ per step: each epoch of ⌈Θ / theta_batch⌉ steps is a permutation of every θ
+    (the last share may be short), the same for a seed and another for another; every θ when the batch
+    holds them all."""
+    from inference.training.config import theta_rows
+
+    n, k = 11, 4
+    for epoch in range(3):
+        shares = [theta_rows(n, k, 5, (1,), epoch * 3 + at) for at in range(3)]
+        assert [len(s) for s in shares] == [4, 4, 3]
+        assert all((np.diff(s) > 0).all() for s in shares)
+        assert sorted(np.concatenate(shares).tolist()) == list(range(n))
+    assert np.array_equal(theta_rows(n, k, 5, (1,), 7), theta_rows(n, k, 5, (1,), 7))
+    assert any(not np.array_equal(theta_rows(n, k, 5, (1,), s), theta_rows(n, k, 6, (1,), s)) for s in range(6))
+    assert theta_rows(n, 0, 5, (1,), 0) is None and theta_rows(n, n, 5, (1,), 0) is None
+
+
+def test_episode_store_fills_and_samples_rows_on_their_own(tiny):
+    """Episodes added to some θ rows fill those rows alone; sampling those rows draws only their
+    episodes (success replay among their terminated ones); a row with nothing stored is an error."""
+    from inference.training.draws import MemberDraws
+    from inference.training.episodes import COLLECT, EpisodeStore, run_episodes
+
+    store = EpisodeStore(tiny.n_theta, 5, tiny.horizon, states=True)
+    rows = np.array([1, 4])
+    ep = run_episodes(tiny, make_agent("planner", tiny), 3, COLLECT, 0, members=rows)
+    store.add(ep, rows)
+    assert store.size.tolist() == [0, 3, 0, 0, 3, 0] and store.ptr.tolist() == [0, 3, 0, 0, 3, 0]
+    store.add(run_episodes(tiny, make_agent("planner", tiny), 3, COLLECT + 3, 0, members=rows[:1]), rows[:1])  # wraps
+    assert store.size.tolist() == [0, 5, 0, 0, 3, 0] and store.ptr.tolist() == [0, 1, 0, 0, 3, 0]
+    z, actions, rewards, length, terminated = store.sample(16, MemberDraws(0, (1,), rows), n_success=4, rows=rows)
+    assert z.shape[:2] == (2, 16)
+    stored = {(r, tuple(store.z[r, i, : tiny.horizon + 1].tolist())) for r in rows for i in range(store.size[r])}
+    for j, r in enumerate(rows):
+        assert all((r, tuple(z[j, b, : tiny.horizon + 1].tolist())) in stored for b in range(16))
+        if ep.terminated[j].any():
+            assert terminated[j, :4].all()
+    with pytest.raises(ValueError, match="no stored episode"):
+        store.sample(2, MemberDraws(0, (1,), np.array([0, 1])), rows=np.array([0, 1]))
+
+
+def test_shared_networks_train_on_a_subset_of_theta_per_step(tmp_path):
+    """With ``theta_batch`` below Θ, each DRQN iteration and predictor step trains that many θ (the
+    curves hold NaN for the others), every θ once per epoch; the bank is complete and replays."""
+    from inference import run_batch
+
+    scenario = parse_scenario(TINY_EXIT, origin="tiny_exit.toml")
+    overrides = networks("shared")
+    overrides["drqn"] |= demonstrations(0) | {"theta_batch": 2, "iterations": 9, "extra_rounds": 0}
+    overrides["predictor"] |= {"theta_batch": 4, "steps": 4, "episodes": 12, "min_episodes": 5}
+    train(scenario, tmp_path / "bank", preset("quick", seed=1, blind={"steps": 2}, **overrides), progress=False)
+    curves = pl.read_parquet(tmp_path / "bank" / "curves.parquet")
+    drqn = curves.filter(pl.col("phase") == "drqn").sort("step", "theta")
+    trained = ~np.isnan(drqn["episode_return"].to_numpy().reshape(9, scenario.n_theta))
+    assert (trained.sum(1) == 2).all()
+    assert (trained.reshape(3, 3, scenario.n_theta).sum(1) == 1).all()  # an epoch: 3 iterations of 2 of 6 θ
+    pred = curves.filter(pl.col("phase") == "predictor").sort("step", "theta")
+    assert (~np.isnan(pred["predictor_ce"].to_numpy().reshape(4, scenario.n_theta))).sum(1).tolist() == [4, 2, 4, 2]
+    meta = json.loads((tmp_path / "bank" / META_FILE).read_text())
+    assert meta["train_config"]["drqn"]["theta_batch"] == 2
+    assert len(meta["metrics"]["greedy_return_ratio"]) == scenario.n_theta
+    assert np.isfinite(meta["metrics"]["predictor_ce"])
+    method = make_method("learned", scenario, bank=tmp_path / "bank")
+    recs = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), 1, 3, tmp_path / "rec",
+                  {"test": True})
+    for tr in run_batch(method, [read(p).without_ground_truth() for p in recs]):
+        assert np.allclose(tr.posterior.sum(1), 1.0, atol=1e-6)
+
+
+def test_default_networks_learn_from_reward_alone(tmp_path):
+    """The presets' default (``auto``: a shared DRQN, per-θ predictors for a few θ, no planner
+    demonstrations) on the tiny maze with time to come back: the greedy policy of the quick preset
+    reaches the exit in most episodes of every θ (seeds 0-4 measured: the smallest per-θ share 0.62-1.0),
+    and bank.json records the networks used and that no demonstrations were."""
+    scenario = parse_scenario(TINY_EXIT, origin="tiny_exit.toml")
+    train(scenario, tmp_path / "bank", preset("quick", seed=1), progress=False)
+    meta = json.loads((tmp_path / "bank" / META_FILE).read_text())
+    assert (meta["architecture"]["drqn_model"], meta["architecture"]["predictor_model"]) == ("shared", "members")
+    drqn = meta["train_config"]["drqn"]
+    assert drqn["demo_episodes"] == drqn["pretrain_episodes"] == 0 and meta["train_config"]["predictor"]["model"] == "members"
+    terminated = np.array(meta["metrics"]["greedy_terminated_per_theta"])
+    assert terminated.shape == (scenario.n_theta,) and (terminated > 0.5).all(), terminated
+

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from recorder import Scenario
 
 from ..bank import LIKELIHOODS
@@ -28,11 +30,15 @@ class DRQNConfig:
 
     hidden: int = DRQN_HIDDEN
     """LSTM width"""
-    model: str = "members"
-    """members (one DRQN per θ, an ensemble) or shared (one DRQN for every θ, conditioned on θ's cell
-    options: :mod:`inference.shared`)"""
+    model: str = "shared"
+    """shared (one DRQN for every θ, conditioned on θ's cell options: :mod:`inference.shared`) or members
+    (one DRQN per θ, an ensemble; needed to train θ groups apart)"""
     shared_hidden: int = SHARED_DRQN_HIDDEN
     """LSTM width of the shared DRQN (``model`` shared; it serves every θ, so it is wider)"""
+    theta_batch: int = 32
+    """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
+    (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
+    per-θ members always train every θ, each its own network)"""
     iterations: int = 0
     """collect-then-learn iterations (0: derived from the scenario, see :func:`resolve`)"""
     iterations_per_state_step: float = 0.08
@@ -43,14 +49,13 @@ class DRQNConfig:
     """most derived iterations"""
     collect_episodes: int = 2
     """episodes per θ collected each iteration (all θ in lockstep)"""
-    pretrain_episodes: int = 32
+    pretrain_episodes: int = 0
     """planner episodes per θ that seed the replay before the first iteration (0: none)"""
     pretrain_steps: int = 500
     """gradient steps on the seeded replay before exploration starts (short episodes: cheap)"""
-    demo_episodes: int = 2
+    demo_episodes: int = 0
     """planner episodes per θ added to the replay each iteration (0 with ``pretrain_episodes`` 0: from reward
-    alone, which does not yet reach the planner's return in every θ of rescue; Q-learning is off-policy,
-    so they only add data)"""
+    alone, the default; Q-learning is off-policy, so they only add data)"""
     exploration: str = "count+restarts"
     """exploration aid from reward alone (:mod:`.explore`): none, or a +-joined subset of count (a bonus
     β/√N over the true (rescued set, cell) per θ) and restarts (episodes restarted from a stored
@@ -70,7 +75,9 @@ class DRQNConfig:
     grad_steps: int = 4
     """gradient steps per iteration"""
     batch_episodes: int = 8
-    """replayed episodes per θ per gradient step"""
+    """replayed episodes per θ per gradient step of per-θ members"""
+    shared_batch_episodes: int = 4
+    """replayed episodes per θ per gradient step of a shared DRQN (what one θ's episodes teach serves every θ)"""
     success_share: float = 0.25
     """share of each replayed batch drawn among the θ's episodes that reached the end (success replay:
     rare successes are learned from often, as in self-imitation)"""
@@ -96,6 +103,11 @@ class DRQNConfig:
     extra_frac: float = 0.25
     """iterations of one such round, as a share of ``iterations``"""
 
+    @property
+    def replay_batch(self) -> int:
+        """Replayed episodes per θ per gradient step of this kind of DRQN."""
+        return self.shared_batch_episodes if self.model == "shared" else self.batch_episodes
+
     def epsilon(self, iteration: int, length: int | None = None) -> float:
         """ε at ``iteration`` of a schedule of ``length`` iterations (default ``iterations``): linear
         from ``eps_start`` to ``eps_end`` over the decay, then flat."""
@@ -109,17 +121,32 @@ class PredictorConfig:
 
     hidden: int = PREDICTOR_HIDDEN
     """LSTM width (the blind predictor's too)"""
-    model: str = "members"
-    """members (one predictor per θ) or shared (one for every θ, conditioned on θ's cell options), the
-    blind predictor's too"""
+    model: str = "auto"
+    """members (one predictor per θ), shared (one for every θ, conditioned on θ's cell options), or auto:
+    members up to ``max_members`` configurations, shared beyond (:func:`resolve`); the blind predictor's too"""
+    max_members: int = 64
+    """most configurations for which ``auto`` trains per-θ predictors (their cost grows with Θ)"""
     shared_hidden: int = SHARED_PREDICTOR_HIDDEN
     """LSTM width of the shared predictors (``model`` shared)"""
+    theta_batch: int = 32
+    """shared predictors' configurations per gradient step (as ``drqn.theta_batch``); their datasets then
+    hold ``episodes · theta_batch / Θ`` episodes per θ, at least ``min_episodes``, so the data and its cost
+    stay those of ``theta_batch`` configurations"""
+    min_episodes: int = 16
+    """fewest trajectories per θ of shared predictors"""
     episodes: int = 800
     """trajectories of π_θ per θ"""
     steps: int = 600
     """gradient steps"""
     batch: int = 16
-    """episodes per θ per step (the blind predictor's too)"""
+    """episodes per θ per step of per-θ predictors (the blind predictor's too)"""
+    shared_batch: int = 4
+    """episodes per θ per step of shared predictors"""
+
+    @property
+    def step_batch(self) -> int:
+        """Episodes per θ per gradient step of this kind of predictor."""
+        return self.shared_batch if self.model == "shared" else self.batch
     lr: float = 3e-3
     """Adam learning rate, decayed by a cosine (the blind predictor's too)"""
     paper_weight: float = 0.05
@@ -176,8 +203,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.likelihood not in LIKELIHOODS:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
-        positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "replay_episodes", "shared_hidden"),
-                    "predictor": ("episodes", "steps", "batch", "shared_hidden"), "blind": ("episodes", "steps"),
+        positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "shared_batch_episodes",
+                             "replay_episodes", "shared_hidden"),
+                    "predictor": ("episodes", "min_episodes", "steps", "batch", "shared_batch", "shared_hidden"),
+                    "blind": ("episodes", "steps"),
                     "schedule": ("eval_episodes",)}
         for group, names in positive.items():
             for name in names:
@@ -188,8 +217,11 @@ class TrainConfig:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
         for group in ("drqn", "predictor"):
-            if getattr(self, group).model not in MODELS:
-                raise ValueError(f"{group}.model must be one of {', '.join(MODELS)}, got {getattr(self, group).model!r}")
+            if getattr(self, group).theta_batch < 0:
+                raise ValueError(f"{group}.theta_batch must be non-negative")
+            kinds = MODELS + (("auto",) if group == "predictor" else ())
+            if getattr(self, group).model not in kinds:
+                raise ValueError(f"{group}.model must be one of {', '.join(kinds)}, got {getattr(self, group).model!r}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:
@@ -211,8 +243,7 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "quick": TrainConfig(preset="quick",
-                         drqn=DRQNConfig(pretrain_episodes=8, pretrain_steps=60, min_iterations=100, max_iterations=150,
-                                         replay_episodes=200),
+                         drqn=DRQNConfig(pretrain_steps=60, min_iterations=100, max_iterations=150, replay_episodes=200),
                          predictor=PredictorConfig(episodes=32, steps=60, batch=8),
                          blind=BlindConfig(episodes=32, steps=60),
                          schedule=Schedule(eval_episodes=8, checkpoint_every_s=20.0)),
@@ -226,20 +257,21 @@ def demonstrations(n: int) -> dict:
     return {"demo_episodes": n, "pretrain_episodes": 16 * n}
 
 
-NETWORKS = ("members", "shared", "shared-drqn")
+NETWORKS = ("auto", "members", "shared", "shared-drqn")
 
 
 def networks(kind: str) -> dict:
-    """Overrides for the networks ``kind``: ``members`` (one DRQN and predictor pair per θ, as the presets
-    have them), ``shared`` (one DRQN and one predictor pair for every θ, conditioned on θ's cells:
-    :mod:`inference.shared`) or ``shared-drqn`` (the DRQN shared, the predictors per θ). A shared network
-    replays 4 episodes per θ per gradient step instead of 8 (DRQN) and 16 (predictors): what one θ's
-    episodes teach serves every θ."""
+    """Overrides for the networks ``kind``: ``auto`` (the presets' default: the DRQN shared, the
+    predictors per θ up to ``predictor.max_members`` configurations and shared beyond), ``members`` (one
+    DRQN and predictor pair per θ; θ groups can be trained apart), ``shared`` (one DRQN and one predictor
+    pair for every θ, conditioned on θ's cells: :mod:`inference.shared`) or ``shared-drqn`` (the DRQN
+    shared, the predictors per θ). A shared network replays fewer episodes per θ per gradient step
+    (``shared_batch_episodes``, ``shared_batch``): what one θ's episodes teach serves every θ."""
     if kind not in NETWORKS:
         raise ValueError(f"networks must be one of {', '.join(NETWORKS)}, got {kind!r}")
-    drqn = {"model": "shared", "batch_episodes": 4} if kind in ("shared", "shared-drqn") else {"model": "members"}
-    predictor = {"model": "shared", "batch": 4} if kind == "shared" else {"model": "members"}
-    return {"drqn": drqn, "predictor": predictor}
+    drqn = "members" if kind == "members" else "shared"
+    predictor = {"auto": "auto", "shared": "shared"}.get(kind, "members")
+    return {"drqn": {"model": drqn}, "predictor": {"model": predictor}}
 
 
 def preset(name: str, **overrides) -> TrainConfig:
@@ -252,7 +284,7 @@ def preset(name: str, **overrides) -> TrainConfig:
 def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
     """The bank's architecture record (see :func:`inference.bank.build_models`; with a shared network,
     :func:`inference.shared.build_bank_models`, and the widths are the shared ones)."""
-    d, p = config.drqn, config.predictor
+    d, p = config.drqn, resolve(scenario, config).predictor
     return {"n_theta": scenario.n_theta, "n_cells": scenario.world.n_free,
             "hidden": d.shared_hidden if d.model == "shared" else d.hidden,
             "head_hidden": config.head_hidden,
@@ -260,12 +292,36 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             **shared_architecture(scenario, d.model, p.model)}
 
 
+def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
+    """The θ (sorted positions) a shared network trains on at ``step`` of a phase (``key``): with a
+    ``theta_batch`` below ``n_theta``, the step's share of a permutation of every θ drawn per epoch of
+    ⌈Θ / theta_batch⌉ steps (each θ once per epoch); None: every θ."""
+    if theta_batch <= 0 or theta_batch >= n_theta:
+        return None
+    per_epoch = -(-n_theta // theta_batch)
+    epoch, at = divmod(step, per_epoch)
+    order = np.random.default_rng([int(seed), *key, epoch]).permutation(n_theta)
+    return np.sort(order[at * theta_batch: (at + 1) * theta_batch])
+
+
+def data_episodes(n_theta: int, config: PredictorConfig, episodes: int) -> int:
+    """Trajectories per θ of a predictor's dataset: ``episodes``, or for shared predictors trained on
+    ``theta_batch`` θ per step, ``episodes · theta_batch / Θ`` (at least ``min_episodes``)."""
+    if config.model != "shared" or not 0 < config.theta_batch < n_theta:
+        return episodes
+    return max(config.min_episodes, -(-episodes * config.theta_batch // n_theta))
+
+
 def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     """``config`` with its budget derived from ``scenario`` where it is left at 0: the DRQN's
     iterations grow with what there is to explore, ``iterations_per_state_step · M · F · T`` (rescued
     sets M, cells F, horizon T; the sparser and longer the task, the more), within
     [``min_iterations``, ``max_iterations``]. Nothing here grows with the number of configurations:
-    every θ explores in parallel."""
+    every θ explores in parallel. Predictors of model ``auto`` become per-θ members up to
+    ``predictor.max_members`` configurations, shared beyond."""
+    if config.predictor.model == "auto":
+        kind = "members" if scenario.n_theta <= config.predictor.max_members else "shared"
+        config = config.replace(predictor={"model": kind})
     d = config.drqn
     if d.iterations > 0:
         return config

@@ -45,6 +45,7 @@ class MemberDraws:
         """[Θ, n] uniform floats in [0, 1) (53 bits)."""
         return (self.bits(n) >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
-    def integers(self, high: int, n: int) -> np.ndarray:
-        """[Θ, n] uniform integers in [0, ``high``)."""
-        return (self.bits(n) % np.uint64(high)).astype(np.int64)
+    def integers(self, high: int | np.ndarray, n: int) -> np.ndarray:
+        """[Θ, n] uniform integers in [0, ``high``) (``high``: one bound, or one per member [Θ])."""
+        high = np.asarray(high, dtype=np.uint64)
+        return (self.bits(n) % (high[:, None] if high.ndim else high)).astype(np.int64)

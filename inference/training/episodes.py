@@ -75,10 +75,13 @@ def run_episodes(scenario: Scenario, agent: Agent, n_per_theta: int, first: int,
 
 class EpisodeStore:
     """Ring buffer of whole episodes, per θ: the DRQN's replay (with ``states``: the true (pos,
-    rescued) too, for exploration), and the predictors' datasets."""
+    rescued) too, for exploration), and the predictors' datasets. Each θ's row fills on its own
+    (``rows`` of :meth:`add` and :meth:`sample`: training on a subset of θ per step)."""
 
     def __init__(self, n_theta: int, capacity: int, horizon: int, states: bool = False):
-        self.capacity, self.size, self.ptr = capacity, 0, 0
+        self.capacity = capacity
+        self.size = np.zeros(n_theta, dtype=np.int64)  # stored episodes per θ
+        self.ptr = np.zeros(n_theta, dtype=np.int64)  # next slot per θ
         self.z = torch.zeros((n_theta, capacity, horizon + 1), dtype=torch.int16)
         self.actions = torch.zeros((n_theta, capacity, horizon), dtype=torch.int8)
         self.rewards = torch.zeros((n_theta, capacity, horizon))
@@ -89,22 +92,28 @@ class EpisodeStore:
             self.pos = torch.zeros((n_theta, capacity, horizon + 1), dtype=torch.int16)
             self.rescued = torch.zeros((n_theta, capacity, horizon + 1), dtype=torch.int16)
 
-    def add(self, ep: Episodes) -> None:
-        """Store ``ep`` [Θ, n, ...], over the oldest episodes; of more than ``capacity`` the last ones."""
+    def _rows(self, rows: np.ndarray | None) -> np.ndarray:
+        return np.arange(len(self.size)) if rows is None else np.asarray(rows, dtype=np.int64)
+
+    def add(self, ep: Episodes, rows: np.ndarray | None = None) -> None:
+        """Store ``ep`` [Θ, n, ...] (or [len(rows), n, ...] into θ ``rows``) over the oldest episodes;
+        of more than ``capacity`` the last ones."""
         if ep.z.shape[1] > self.capacity:
             ep = Episodes(*(getattr(ep, f.name)[:, -self.capacity:] for f in dataclasses.fields(Episodes)))
+        rows = self._rows(rows)
         n = ep.z.shape[1]
-        idx = (self.ptr + np.arange(n)) % self.capacity
-        self.z[:, idx] = torch.from_numpy(ep.z.astype(np.int16))
-        self.actions[:, idx] = torch.from_numpy(ep.actions.astype(np.int8))
-        self.rewards[:, idx] = torch.from_numpy(ep.rewards)
-        self.length[:, idx] = torch.from_numpy(ep.length)
-        self.terminated[:, idx] = torch.from_numpy(ep.terminated)
+        r = torch.from_numpy(rows)[:, None]
+        idx = torch.from_numpy((self.ptr[rows, None] + np.arange(n)) % self.capacity)  # [rows, n]
+        self.z[r, idx] = torch.from_numpy(ep.z.astype(np.int16))
+        self.actions[r, idx] = torch.from_numpy(ep.actions.astype(np.int8))
+        self.rewards[r, idx] = torch.from_numpy(ep.rewards)
+        self.length[r, idx] = torch.from_numpy(ep.length)
+        self.terminated[r, idx] = torch.from_numpy(ep.terminated)
         if self.states:
-            self.pos[:, idx] = torch.from_numpy(ep.pos.astype(np.int16))
-            self.rescued[:, idx] = torch.from_numpy(ep.rescued.astype(np.int16))
-        self.ptr = int((self.ptr + n) % self.capacity)
-        self.size = min(self.size + n, self.capacity)
+            self.pos[r, idx] = torch.from_numpy(ep.pos.astype(np.int16))
+            self.rescued[r, idx] = torch.from_numpy(ep.rescued.astype(np.int16))
+        self.ptr[rows] = (self.ptr[rows] + n) % self.capacity
+        self.size[rows] = np.minimum(self.size[rows] + n, self.capacity)
 
     def fill(self, scenario: Scenario, agent: Agent, first: int, seed: int,
              members: np.ndarray | None = None) -> EpisodeStore:
@@ -116,29 +125,34 @@ class EpisodeStore:
         return self
 
     def sample(self, n: int, draws: MemberDraws, states: bool = False,
-               n_success: int = 0) -> tuple[torch.Tensor, ...]:
-        """n episodes per θ: (z, actions, rewards, length, terminated), and with ``states`` their true
-        (pos, rescued) [Θ, n, T'+1] after them, padded past the horizon to T'+1 steps with n (T'+1) a
-        multiple of :data:`ALIGN`. The first ``n_success`` of each θ are drawn among its terminated
-        episodes, where it has any (success replay).
+               n_success: int = 0, rows: np.ndarray | None = None) -> tuple[torch.Tensor, ...]:
+        """n episodes per θ (of θ ``rows``, default all; ``draws`` are theirs): (z, actions, rewards,
+        length, terminated), and with ``states`` their true (pos, rescued) [Θ, n, T'+1] after them,
+        padded past the horizon to T'+1 steps with n (T'+1) a multiple of :data:`ALIGN`. The first
+        ``n_success`` of each θ are drawn among its terminated episodes, where it has any (success replay).
 
         The fixed length makes a member's batch the same whichever members are sampled beside it, and
         the alignment puts each member's block at the same offset within CPU vector loops (torch
         computes a tensor's tail past its last full vector by other code, whose exp and tanh round
         differently): a member's losses and gradients are then bit-identical in any group of θ."""
-        idx = draws.integers(self.size, n)
+        rows = self._rows(rows)
+        size = self.size[rows]
+        if (size < 1).any():
+            raise ValueError("sampling θ with no stored episode")
+        idx = draws.integers(size, n)
         if n_success > 0:
-            done = self.terminated[:, : self.size].numpy()  # [Θ, size]
-            u = draws.random(self.size)
+            top = int(size.max())
+            done = self.terminated[torch.from_numpy(rows), :top].numpy() & (np.arange(top) < size[:, None])
+            u = draws.random(top)
             pick = np.argsort(-(u + done), axis=1)[:, :n_success]  # random terminated ones first
             idx[:, :n_success] = np.where(np.take_along_axis(done, pick, 1), pick, idx[:, :n_success])
         idx = torch.from_numpy(idx)
-        rows = torch.arange(self.z.shape[0])[:, None]
+        r = torch.from_numpy(rows)[:, None]
         t1 = self.z.shape[-1]
         pad = -t1 % (ALIGN // math.gcd(n, ALIGN))
-        steps = lambda x: F.pad(x[rows, idx].long(), (0, pad))  # noqa: E731
-        out = (steps(self.z), steps(self.actions), F.pad(self.rewards[rows, idx], (0, pad)), self.length[rows, idx],
-               self.terminated[rows, idx])
+        steps = lambda x: F.pad(x[r, idx].long(), (0, pad))  # noqa: E731
+        out = (steps(self.z), steps(self.actions), F.pad(self.rewards[r, idx], (0, pad)), self.length[r, idx],
+               self.terminated[r, idx])
         if states:
             out += (steps(self.pos), steps(self.rescued))
         return out
@@ -155,9 +169,12 @@ class EpisodeStore:
         return ("z", "actions", "rewards", "length", "terminated") + (("pos", "rescued") if self.states else ())
 
     def state_dict(self) -> dict:
-        return {**{k: getattr(self, k) for k in self._keys()}, "size": self.size, "ptr": self.ptr}
+        return {**{k: getattr(self, k) for k in self._keys()}, "size": torch.from_numpy(self.size.copy()),
+                "ptr": torch.from_numpy(self.ptr.copy())}
 
     def load_state_dict(self, d: dict) -> None:
         for k in self._keys():
             getattr(self, k).copy_(d[k])
-        self.size, self.ptr = int(d["size"]), int(d["ptr"])
+        n = len(self.size)  # a checkpoint of one fill level for every θ holds plain integers
+        self.size = np.broadcast_to(np.asarray(d["size"], dtype=np.int64), (n,)).copy()
+        self.ptr = np.broadcast_to(np.asarray(d["ptr"], dtype=np.int64), (n,)).copy()

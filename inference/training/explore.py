@@ -49,22 +49,31 @@ class VisitCounts:
         self.n_free = n_free
         self.counts = torch.zeros((n_theta, n_masks * n_free), dtype=torch.float32)
 
-    def add(self, pos: np.ndarray, rescued: np.ndarray, length: np.ndarray, first: np.ndarray | None = None) -> None:
+    def add(self, pos: np.ndarray, rescued: np.ndarray, length: np.ndarray, first: np.ndarray | None = None,
+            rows: np.ndarray | None = None) -> None:
         """Count the states reached by steps first..length (``first`` [Θ, B], default 1; a replayed prefix
-        is not counted twice): ``pos``/``rescued`` [Θ, B, T+1], ``length`` [Θ, B]."""
+        is not counted twice): ``pos``/``rescued`` [Θ, B, T+1], ``length`` [Θ, B]; of θ ``rows`` (default all)."""
         k = np.arange(pos.shape[-1])
         lo = 1 if first is None else np.maximum(first, 1)[..., None]
         valid = (k >= lo) & (k <= length[..., None])  # [Θ, B, T+1]
         flat = torch.from_numpy((rescued * self.n_free + pos).reshape(pos.shape[0], -1).astype(np.int64))
-        self.counts.scatter_add_(1, flat, torch.from_numpy(valid.reshape(pos.shape[0], -1).astype(np.float32)))
+        add = torch.from_numpy(valid.reshape(pos.shape[0], -1).astype(np.float32))
+        if rows is None:
+            self.counts.scatter_add_(1, flat, add)
+        else:
+            r = torch.as_tensor(rows, dtype=torch.long)
+            self.counts[r] = self.counts[r].scatter_add_(1, flat, add)
 
-    def bonus(self, pos: torch.Tensor, rescued: torch.Tensor, scale: float, episodic: bool = False) -> torch.Tensor:
+    def bonus(self, pos: torch.Tensor, rescued: torch.Tensor, scale: float, episodic: bool = False,
+              rows: np.ndarray | None = None) -> torch.Tensor:
         """β · N^(-1/2) of arriving in each state of whole episodes, ``pos``/``rescued`` [Θ, B, T+1] ->
         [Θ, B, T] (step k's bonus is for state k + 1). ``episodic``: only a state's first visit in its
-        episode earns it (NGU / BeBold style: within an episode, the way on is worth more than the way back)."""
+        episode earns it (NGU / BeBold style: within an episode, the way on is worth more than the way back).
+        ``rows``: the episodes are of these θ (default all)."""
         n, b, t1 = pos.shape
         state = rescued.long() * self.n_free + pos.long()  # [Θ, B, T+1]
-        r = scale * self.counts.gather(1, state.reshape(n, -1)).clamp(min=1.0).rsqrt().reshape(n, b, t1)
+        counts = self.counts if rows is None else self.counts[torch.as_tensor(rows, dtype=torch.long)]
+        r = scale * counts.gather(1, state.reshape(n, -1)).clamp(min=1.0).rsqrt().reshape(n, b, t1)
         if episodic:
             k = torch.arange(t1).expand(n, b, t1)
             first = torch.full((n, b, self.counts.shape[1]), t1).scatter_reduce(2, state, k, "amin")
@@ -94,37 +103,42 @@ class Archive:
         self.pos = torch.zeros((n_theta, n_states, horizon + 1), dtype=torch.int16)
         self.rescued = torch.zeros((n_theta, n_states, horizon + 1), dtype=torch.int16)
 
-    def add(self, ep, max_cut: int) -> None:
-        """Keep, for every state that episodes ``ep`` ([Θ, B, ...] with true states) reach at a step
-        0 < k <= ``max_cut`` before their end, the episode if it got there sooner than the archived one."""
+    def add(self, ep, max_cut: int, rows: np.ndarray | None = None) -> None:
+        """Keep, for every state that episodes ``ep`` ([Θ, B, ...] with true states; of θ ``rows``,
+        default all) reach at a step 0 < k <= ``max_cut`` before their end, the episode if it got there
+        sooner than the archived one."""
         n, b, t1 = ep.pos.shape
         k = np.arange(t1)
         ok = (k > 0) & (k < ep.length[..., None]) & (k <= max_cut)  # [Θ, B, T+1] (not the end: nothing follows)
         state = torch.from_numpy((ep.rescued * self.n_free + ep.pos).reshape(n, -1))
         code = torch.from_numpy(np.where(ok, k * b + np.arange(b)[:, None], np.iinfo(np.int64).max).reshape(n, -1))
-        best = torch.full(self.cut.shape, np.iinfo(np.int64).max).scatter_reduce(1, state, code, "amin")
+        r = torch.arange(n) if rows is None else torch.as_tensor(rows, dtype=torch.long)
+        cut = self.cut[r]
+        best = torch.full(cut.shape, np.iinfo(np.int64).max).scatter_reduce(1, state, code, "amin")
         new_k, new_b = best // b, best % b
-        better = (best < np.iinfo(np.int64).max) & ((self.cut < 0) | (new_k < self.cut))  # [Θ, S]
+        better = (best < np.iinfo(np.int64).max) & ((cut < 0) | (new_k < cut))  # [Θ, S]
         th, st = better.nonzero(as_tuple=True)
         src = new_b[th, st].numpy()
-        self.cut[th, st] = new_k[th, st]
+        self.cut[r[th], st] = new_k[th, st]
         for name in ("z", "actions", "rewards", "pos", "rescued"):
             kept = getattr(self, name)
-            kept[th, st] = torch.from_numpy(getattr(ep, name)[th.numpy(), src]).to(kept.dtype)
+            kept[r[th], st] = torch.from_numpy(getattr(ep, name)[th.numpy(), src]).to(kept.dtype)
 
-    def draw(self, counts: VisitCounts, n_per_theta: int, draws: MemberDraws):
-        """Restart points [Θ, n]: archived states drawn with weight N(m, s)^(-power) (the frontier of the
-        visit counts), by inverse CDF of the members' own uniforms. Returns (z, actions, rewards, pos,
-        rescued) rows [Θ, n, ...] and cut [Θ, n] (0 where θ has nothing archived)."""
-        n = self.cut.shape[0]
+    def draw(self, counts: VisitCounts, n_per_theta: int, draws: MemberDraws, rows: np.ndarray | None = None):
+        """Restart points [Θ, n] (of θ ``rows``, default all): archived states drawn with weight
+        N(m, s)^(-power) (the frontier of the visit counts), by inverse CDF of the members' own uniforms.
+        Returns (z, actions, rewards, pos, rescued) rows [Θ, n, ...] and cut [Θ, n] (0 where θ has
+        nothing archived)."""
+        r = torch.arange(self.cut.shape[0]) if rows is None else torch.as_tensor(rows, dtype=torch.long)
+        n = len(r)
         # numpy's pow is computed alike at every position (torch's vector loops round a tail differently)
-        w = torch.from_numpy(np.where(self.cut.numpy() > 0,
-                                      np.power(counts.counts.double().clamp(min=1.0).numpy(), -self.power), 0.0))
+        w = torch.from_numpy(np.where(self.cut[r].numpy() > 0,
+                                      np.power(counts.counts[r].double().clamp(min=1.0).numpy(), -self.power), 0.0))
         cdf = w.cumsum(1)
         total = cdf[:, -1:]
         u = torch.from_numpy(draws.random(n_per_theta)) * total
         pick = torch.searchsorted(cdf, u, right=True).clamp(max=w.shape[1] - 1)
-        rows = torch.arange(n)[:, None]
+        rows = r[:, None]
         cut = torch.where(total == 0, 0, self.cut[rows, pick].clamp(min=0))
         return tuple(getattr(self, k)[rows, pick] for k in ("z", "actions", "rewards", "pos", "rescued")), cut
 

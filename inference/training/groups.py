@@ -40,7 +40,11 @@ def check_groupable(config: TrainConfig) -> None:
     """Refuse (ValueError) a config whose groups would not reproduce the whole run's members bit for bit:
     LSTM widths that leave a member's gate block [B, 4H] and state [B, H] off the CPU vector loops'
     alignment (torch rounds a tensor's tail with other exp/tanh code; replay batches are padded in time
-    for the other per-step tensors, :meth:`EpisodeStore.sample`)."""
+    for the other per-step tensors, :meth:`EpisodeStore.sample`), or a network shared by every θ."""
+    for group in ("drqn", "predictor"):
+        if getattr(config, group).model != "members":
+            raise ValueError(f"training in groups needs per-θ members: {group}.model is "
+                             f"{getattr(config, group).model!r} (percept train --networks members)")
     for name, hidden in (("drqn.hidden", config.drqn.hidden), ("predictor.hidden", config.predictor.hidden)):
         if hidden % LSTM_ALIGN:
             raise ValueError(f"training in groups needs {name} to be a multiple of {LSTM_ALIGN} (got {hidden}): "

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import copy
 import time
+import threading
+from concurrent.futures import ThreadPoolExecutor, wait
 from collections.abc import Sequence
 from functools import partial
 from pathlib import Path
@@ -37,9 +39,9 @@ from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch
                     write_model_files)
 from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal
-from ..shared import build_bank_models, is_shared
+from ..shared import build_bank_models, is_shared, serving
 from . import episodes as E
-from .config import TrainConfig, architecture, resolve, resolved_config
+from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts
@@ -99,16 +101,28 @@ class _Run:
         self.elapsed0 = 0.0
         self.best: dict | None = None  # during the per-θ check: the best version of every member so far
         self.t_start = self.last_ckpt = time.perf_counter()
+        self.lock, self.stop = threading.Lock(), threading.Event()  # for a fit beside the others (see run)
 
-    def draws(self, *key: int) -> MemberDraws:
-        """The random numbers of one step (``key``: phase, step), per member (see :mod:`.draws`)."""
-        return MemberDraws(self.config.seed, key, self.members)
+    def draws(self, *key: int, rows: np.ndarray | None = None) -> MemberDraws:
+        """The random numbers of one step (``key``: phase, step), per member (see :mod:`.draws`; of the
+        members at ``rows``, default all)."""
+        return MemberDraws(self.config.seed, key, self.members if rows is None else self.members[rows])
 
-    def episodes(self, agent, n_per_theta: int, first: int, restart=None) -> Episodes:
-        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, self.members)
+    def episodes(self, agent, n_per_theta: int, first: int, restart=None, rows: np.ndarray | None = None) -> Episodes:
+        members = self.members if rows is None else self.members[rows]
+        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, members)
 
-    def drqn_agent(self, **options) -> DrqnAgent:
-        return DrqnAgent(self.scenario, model=self.drqn, members=self.members, **options)
+    def drqn_agent(self, rows: np.ndarray | None = None, **options) -> DrqnAgent:
+        """The DRQN being trained as an agent (of the members at ``rows``, within their ``serving``)."""
+        return DrqnAgent(self.scenario, model=self.drqn, members=self.members if rows is None else self.members[rows],
+                         **options)
+
+    def rows(self, model, theta_batch: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
+        """The θ a shared ``model`` trains on at this step (see :func:`.config.theta_rows`); None: every θ
+        (always for per-θ members)."""
+        if not is_shared(model):
+            return None
+        return theta_rows(len(self.members), theta_batch, self.config.seed, key, step)
 
     # ------------------------------------------------------------------------------- checkpoint
 
@@ -149,6 +163,10 @@ class _Run:
         """Save everything (atomically) and the curves, at most every ``checkpoint_every_s`` unless ``force``."""
         if not force and time.perf_counter() - self.last_ckpt <= self.config.schedule.checkpoint_every_s:
             return
+        with self.lock:  # a fit beside (see :meth:`run`) does not step while its state is saved
+            self._save_checkpoint()
+
+    def _save_checkpoint(self) -> None:
         tmp = self.out / (CHECKPOINT_FILE + ".tmp")
         torch.save({"format": CHECKPOINT_FORMAT, "scenario_sha256": self.scenario.sha256, "config": self.resolved,
                     "done": dict(self.done),
@@ -170,27 +188,42 @@ class _Run:
     # ------------------------------------------------------------------------------- phases
 
     def run(self, resume: bool) -> Path:
+        """Every phase. The blind predictor's data and fit do not depend on the DRQN, so with two torch
+        threads or more it is fitted on a thread of its own beside phases 1-2 (each on one thread; torch
+        releases the GIL inside its ops): the bank is the same as one thread's, bit for bit."""
         self.out.mkdir(parents=True, exist_ok=True)
         if resume:
             self._load()
-        self.train_drqn()
-        data = EpisodeStore(len(self.members), self.config.predictor.episodes, self.scenario.horizon)
-        data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
-        self.fit("predictor", data, key=3)
-        blind_cfg = self.config.blind
+        n, pcfg, blind_cfg = len(self.members), self.config.predictor, self.config.blind
         options = {"epsilon": blind_cfg.explorer_epsilon} if blind_cfg.agent == "explorer" else {}
-        blind_data = EpisodeStore(len(self.members), blind_cfg.episodes, self.scenario.horizon)
+        blind_data = EpisodeStore(n, data_episodes(n, pcfg, blind_cfg.episodes), self.scenario.horizon)
         blind_data.fill(self.scenario, make_agent(blind_cfg.agent, self.scenario, self.eta, **options), E.BLIND,
                         self.config.seed, self.members)
-        self.fit("blind", blind_data, key=6)
+        threads = torch.get_num_threads()
+        pool = ThreadPoolExecutor(1) if threads >= 2 else None
+        try:
+            if pool is not None:
+                torch.set_num_threads(1)
+                beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
+            self.train_drqn()
+            data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
+            data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
+            self.fit("predictor", data, 3)
+            if pool is None:
+                self.fit("blind", blind_data, 6)
+            else:
+                while not wait([beside], timeout=self.config.schedule.checkpoint_every_s).done:
+                    self.checkpoint()
+                beside.result()  # its error, if any
+        finally:
+            if pool is not None:
+                self.stop.set()  # an interrupted run: the fit beside ends after its step
+                pool.shutdown()
+                torch.set_num_threads(threads)
         per_theta = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed,
                              members=self.members, per_theta_only=True)
-        with torch.no_grad():
-            for name, d in (("predictor", data), ("blind", blind_data)):
-                fit = self.fits[name]
-                ce, mse, bce = predictor_losses(fit.model, d.sample(64, self.draws(5)), fit.cells_rc)
-                per_theta |= {f"{name}_ce": ce.double().numpy(), f"{name}_mse": mse.double().numpy(),
-                              f"{name}_end_bce": bce.double().numpy()}
+        for name, d in (("predictor", data), ("blind", blind_data)):
+            per_theta |= {f"{name}_{k}": v for k, v in self._held_losses(self.fits[name], d).items()}
         self.checkpoint(force=True)
         if not self.whole:
             save_part(self.out, self.scenario, self.members, (self.drqn, self.predictor, self.blind),
@@ -202,24 +235,43 @@ class _Run:
                   seed=self.config.seed, metrics=metrics)
         return self.out
 
-    def _bar(self, total: int, initial: int, label: str, unit: str):
+    def _held_losses(self, fit: PredictorFit, data: EpisodeStore) -> dict[str, np.ndarray]:
+        """A fitted predictor's losses per θ [Θ] (ce, mse, end_bce) on 64 of its episodes per θ; a shared
+        predictor by blocks of ``theta_batch`` θ, so memory stays that of a training step."""
+        n = len(self.members)
+        block = self.config.predictor.theta_batch if is_shared(fit.model) and self.config.predictor.theta_batch else n
+        out = {k: np.zeros(n) for k in ("ce", "mse", "end_bce")}
+        with torch.no_grad():
+            for lo in range(0, n, block):
+                rows = np.arange(lo, min(n, lo + block))
+                with serving((fit.model,), None if len(rows) == n else rows):
+                    losses = predictor_losses(fit.model, data.sample(64, self.draws(5, rows=rows), rows=rows),
+                                              fit.cells_rc)
+                for k, v in zip(out, losses):
+                    out[k][rows] = v.double().numpy()
+        return out
+
+    def _bar(self, total: int, initial: int, label: str, unit: str, position: int = 0):
         from tqdm import tqdm
 
         return tqdm(total=total, initial=initial, desc=f"{label} {self.scenario.name}", unit=unit,
-                    disable=not self.progress)
+                    disable=not self.progress, position=position)
 
     def train_drqn(self) -> None:
         """Phase 1: seed the replay with planner episodes and learn from them (if configured), then
         collect ε-greedy episodes of every θ and learn, iteration by iteration."""
-        cfg, seed, scenario = self.config.drqn, self.config.seed, self.scenario
+        cfg, scenario = self.config.drqn, self.scenario
         self.drqn.train()
         planner = PlannerAgent(scenario, self.eta)
         if self.done["drqn"] == 0 and cfg.pretrain_steps > 0 and cfg.pretrain_episodes > 0:
             self.replay.add(self.episodes(planner, cfg.pretrain_episodes, E.PRETRAIN))
             draws = self.draws(0)
             with self._bar(cfg.pretrain_steps, 0, "drqn seed", "step") as bar:
-                for _ in range(cfg.pretrain_steps):
-                    self.learner.step(self.replay, draws)
+                for step in range(cfg.pretrain_steps):
+                    rows = self.rows(self.drqn, cfg.theta_batch, (0,), step)  # None: every θ, one stream
+                    with serving((self.drqn, self.target), rows):
+                        self.learner.step(self.replay, draws if rows is None else self.draws(0, step, rows=rows),
+                                          rows=rows)
                     bar.update(1)
         self._iterate(0, cfg.iterations)
         self._fill_shortfall()
@@ -228,33 +280,50 @@ class _Run:
     def _iterate(self, origin: int, length: int) -> None:
         """Iterations ``origin`` .. ``origin + length - 1`` (resuming after the ones done), with the
         exploration schedules (ε, β, restart share) running from their start over these ``length``."""
-        cfg, seed, scenario = self.config.drqn, self.config.seed, self.scenario
-        planner = PlannerAgent(scenario, self.eta)
+        cfg = self.config.drqn
+        planner = PlannerAgent(self.scenario, self.eta)
         label = "drqn" if origin == 0 else "drqn extra"
         with self._bar(length, max(0, self.done["drqn"] - origin), label, "it") as bar:
             for it in range(max(origin, self.done["drqn"]), origin + length):
-                draws = self.draws(1, it)
-                at = it - origin  # position in the schedules
-                eps = cfg.epsilon(at, length)
-                agent = self.drqn_agent(mode="epsilon", epsilon=eps)
-                restart = self._restarts(at, length, draws)
-                episodes = self.episodes(agent, cfg.collect_episodes, E.COLLECT + it * cfg.collect_episodes, restart)
-                self.replay.add(episodes)
-                self.counts.add(episodes.pos, episodes.rescued, episodes.length,
-                                None if restart is None else restart[1] + 1)  # the replayed prefix is counted once
-                if "restarts" in self.exploration:
-                    self.archive.add(episodes, self.max_cut)
-                if cfg.demo_episodes:
-                    self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes))
-                beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
-                bonus = partial(self.counts.bonus, scale=beta, episodic=cfg.bonus_episodic) if beta > 0 else None
-                losses = np.mean([self.learner.step(self.replay, draws, bonus) for _ in range(cfg.grad_steps)], axis=0)
-                ret = episodes.returns().mean(1)
-                self.log("drqn", step=it, episode_return=ret, td_loss=losses, epsilon=eps)
+                rows = self.rows(self.drqn, cfg.theta_batch, (1,), it)  # None: every θ
+                with serving((self.drqn, self.target), rows):
+                    ret, losses, eps = self._iteration(it, at=it - origin, length=length, rows=rows, planner=planner)
+                self.log("drqn", step=it, episode_return=self._per_theta(ret, rows),
+                         td_loss=self._per_theta(losses, rows), epsilon=eps)
                 self.done["drqn"] = it + 1
                 bar.update(1)
                 bar.set_postfix(ret=f"{ret.mean():.1f}", td=f"{losses.mean():.3f}", eps=f"{eps:.2f}")
                 self.checkpoint()
+
+    def _iteration(self, it: int, at: int, length: int, rows: np.ndarray | None, planner) -> tuple:
+        """One iteration (at position ``at`` of its schedules of ``length``) on the θ ``rows`` (None: all):
+        collect ε-greedy episodes (some restarted), count and archive them, add demonstrations if
+        configured, take the gradient steps. Returns (mean return [rows], TD loss [rows], ε)."""
+        cfg = self.config.drqn
+        draws = self.draws(1, it, rows=rows)
+        eps = cfg.epsilon(at, length)
+        agent = self.drqn_agent(rows, mode="epsilon", epsilon=eps)
+        restart = self._restarts(at, length, draws, rows)
+        episodes = self.episodes(agent, cfg.collect_episodes, E.COLLECT + it * cfg.collect_episodes, restart, rows)
+        self.replay.add(episodes, rows)
+        self.counts.add(episodes.pos, episodes.rescued, episodes.length,
+                        None if restart is None else restart[1] + 1, rows)  # the replayed prefix is counted once
+        if "restarts" in self.exploration:
+            self.archive.add(episodes, self.max_cut, rows)
+        if cfg.demo_episodes:
+            self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes, rows=rows), rows)
+        beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
+        bonus = partial(self.counts.bonus, scale=beta, episodic=cfg.bonus_episodic, rows=rows) if beta > 0 else None
+        losses = np.mean([self.learner.step(self.replay, draws, bonus, rows) for _ in range(cfg.grad_steps)], axis=0)
+        return episodes.returns().mean(1), losses, eps
+
+    def _per_theta(self, values: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
+        """Per-θ values of a step [Θ] from those of its ``rows`` (NaN for the θ it did not train)."""
+        if rows is None:
+            return values
+        out = np.full(len(self.members), np.nan)
+        out[rows] = values
+        return out
 
     def _fill_shortfall(self) -> None:
         """The per-θ check: θ whose greedy DRQN earns less than ``min_return_ratio`` of the planner's
@@ -294,7 +363,7 @@ class _Run:
                      first=E.CHECK, members=self.members, per_theta_only=True)
         return torch.from_numpy(m["greedy_return_ratio"])
 
-    def _restarts(self, at: int, length: int, draws: MemberDraws):
+    def _restarts(self, at: int, length: int, draws: MemberDraws, rows: np.ndarray | None = None):
         """Restart points of this iteration's episodes (``restarts``): with the annealed share, an episode
         begins with an archived episode's first k steps, the state drawn by N^(-restart_power) (the
         frontier of the visit counts); else None."""
@@ -302,25 +371,34 @@ class _Run:
         share = anneal(cfg.restart_share, at, length, cfg.restart_anneal_frac) if "restarts" in self.exploration else 0
         if share <= 0:
             return None
-        rows, cut = self.archive.draw(self.counts, cfg.collect_episodes, draws)
+        kept, cut = self.archive.draw(self.counts, cfg.collect_episodes, draws, rows)
         z, actions, rewards, pos, rescued = (x.numpy().astype(np.float32 if x.is_floating_point() else np.int64)
-                                             for x in rows)
+                                             for x in kept)
         cut = np.where(draws.random(cfg.collect_episodes) < share, cut.numpy(), 0)
         return Episodes(z=z, actions=actions, rewards=rewards, length=cut, terminated=np.zeros(cut.shape, bool),
                         pos=pos, rescued=rescued), cut
 
-    def fit(self, phase: str, data: EpisodeStore, key: int) -> None:
-        """Phases 2 and 3: fit the predictor ``phase`` on ``data``."""
+    def fit(self, phase: str, data: EpisodeStore, key: int, position: int = 0) -> None:
+        """Phases 2 and 3: fit the predictor ``phase`` on ``data`` (draw key ``key``). Each step holds the
+        run's lock, which a checkpoint takes too, so a fit may run on a thread beside the others; only the
+        main thread (``position`` 0) writes checkpoints."""
         fit = self.fits[phase]
-        with self._bar(fit.steps, self.done[phase], phase, "step") as bar:
+        with self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
             for step in range(self.done[phase], fit.steps):
-                losses = fit.step(data, step, self.draws(key, step))
-                self.log(phase, step=step, **losses)
-                self.done[phase] = step + 1
+                if self.stop.is_set():
+                    return
+                rows = self.rows(fit.model, self.config.predictor.theta_batch, (key,), step)
+                with self.lock:
+                    with serving((fit.model,), rows):
+                        losses = fit.step(data, step, self.draws(key, step, rows=rows), rows)
+                    self.log(phase, step=step, **{k: self._per_theta(v, rows) for k, v in losses.items()})
+                    self.done[phase] = step + 1
                 bar.update(1)
-                bar.set_postfix(ce=f"{losses['predictor_ce'].mean():.3f}", mse=f"{losses['predictor_mse'].mean():.3f}",
-                                end=f"{losses['predictor_end_bce'].mean():.3f}")
-                self.checkpoint()
+                bar.set_postfix(ce=f"{np.nanmean(losses['predictor_ce']):.3f}",
+                                mse=f"{np.nanmean(losses['predictor_mse']):.3f}",
+                                end=f"{np.nanmean(losses['predictor_end_bce']):.3f}")
+                if position == 0:
+                    self.checkpoint()
         fit.model.eval().requires_grad_(False)
 
 

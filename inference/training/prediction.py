@@ -44,11 +44,13 @@ class PredictorFit:
         self.model, self.config, self.steps, self.cells_rc = model, config, steps, cells_rc
         self.opt = torch.optim.Adam(model.parameters(), lr=config.lr)
 
-    def step(self, data: EpisodeStore, step: int, draws: MemberDraws) -> dict[str, np.ndarray]:
-        """One step; returns the losses per θ by name."""
+    def step(self, data: EpisodeStore, step: int, draws: MemberDraws,
+             rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """One step (on θ ``rows`` of ``data``, default all: the model then serves those θ); returns the
+        losses per θ by name."""
         for g in self.opt.param_groups:
             g["lr"] = float(self.config.lr * 0.5 * (1 + np.cos(np.pi * step / self.steps)))
-        ce, mse, bce = predictor_losses(self.model, data.sample(self.config.batch, draws), self.cells_rc)
+        ce, mse, bce = predictor_losses(self.model, data.sample(self.config.step_batch, draws, rows=rows), self.cells_rc)
         self.opt.zero_grad(set_to_none=True)
         (ce + self.config.paper_weight * mse + bce).sum().backward()
         self.opt.step()

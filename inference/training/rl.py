@@ -45,14 +45,16 @@ class QLearner:
         self.drqn, self.target, self.config, self.gamma = drqn, target, config, gamma
         self.opt = torch.optim.Adam(drqn.parameters(), lr=config.lr)
 
-    def step(self, replay: EpisodeStore, draws: MemberDraws, bonus=None) -> np.ndarray:
-        """Returns the TD loss per θ [Θ]. ``bonus(pos, rescued) -> [Θ, B, T]``: an exploration reward for
-        arriving in each true state of the episodes (``pos``/``rescued`` [Θ, B, T+1]), added to the rewards."""
-        n, n_success = self.config.batch_episodes, round(self.config.success_share * self.config.batch_episodes)
+    def step(self, replay: EpisodeStore, draws: MemberDraws, bonus=None, rows: np.ndarray | None = None) -> np.ndarray:
+        """Returns the TD loss per θ [Θ] (of θ ``rows`` of the replay, default all: the networks then serve
+        those θ). ``bonus(pos, rescued) -> [Θ, B, T]``: an exploration reward for arriving in each true
+        state of the episodes (``pos``/``rescued`` [Θ, B, T+1]), added to the rewards."""
+        n = self.config.replay_batch
+        n_success = round(self.config.success_share * n)
         if bonus is None:
-            batch = replay.sample(n, draws, n_success=n_success)
+            batch = replay.sample(n, draws, n_success=n_success, rows=rows)
         else:
-            z, actions, rewards, length, terminated, pos, rescued = replay.sample(n, draws, True, n_success)
+            z, actions, rewards, length, terminated, pos, rescued = replay.sample(n, draws, True, n_success, rows)
             valid = torch.arange(rewards.shape[-1]) < length[..., None]
             rewards = rewards + torch.where(valid, bonus(pos, rescued), 0.0)
             batch = (z, actions, rewards, length, terminated)

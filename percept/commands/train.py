@@ -17,7 +17,7 @@ if TYPE_CHECKING:
     from inference.training import TrainConfig
     from recorder import Scenario
 
-HELP = "train the learned method's model bank (DRQN + LSTM predictor per configuration)"
+HELP = "train the learned method's model bank (the DRQN and LSTM predictors of every configuration)"
 
 
 @dataclass(frozen=True)
@@ -32,12 +32,13 @@ class Config(ExecutorOptions):
     preset: str = field(default="full", metadata={"choices": ("quick", "full")})
     """training budget: quick (tests) or full; the DRQN's iterations are derived from the scenario in both"""
     demos: int | None = None
-    """planner episodes per θ added to the DRQN's replay each iteration (and 16 times as many seeding it);
-    0: the DRQN learns from reward alone (default: the preset's, 2; recorded in bank.json either way)"""
-    networks: str = field(default="members", metadata={"choices": ("members", "shared", "shared-drqn")})
-    """members: one DRQN and predictor pair per θ; shared: one of each for every θ, conditioned on θ's cell
-    options (parameters and replayed episodes per step no longer grow with the number of θ); shared-drqn:
-    the DRQN shared, the predictors per θ"""
+    """planner episodes per θ added to the DRQN's replay each iteration (and 16 times as many seeding it), an
+    optional aid (default: the preset's, 0: the DRQN learns from reward alone; recorded in bank.json either way)"""
+    networks: str = field(default="auto", metadata={"choices": ("auto", "members", "shared", "shared-drqn")})
+    """auto: the DRQN shared by every θ (conditioned on θ's cell options; a subset of θ per iteration, so its cost
+    does not grow with the number of θ), the predictors per θ up to 64 configurations and shared beyond (with
+    --groups, --executor ray or several banks: members); members: one DRQN and predictor pair per θ (θ groups
+    can be trained apart); shared: one of each for every θ; shared-drqn: the DRQN shared, the predictors per θ"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
     rrd: Path | None = None
@@ -92,15 +93,17 @@ def run(config: Config) -> int:
         check_output_file(config.rrd, "--rrd")
         if len(scenarios) * len(config.seed) > 1:
             raise CommandError("--rrd writes one bank's curves: train one scenario and seed with it")
-    overrides = networks(config.networks)
+    several = len(scenarios) * len(config.seed) > 1
+    grouped = several or config.groups > 1 or config.executor != "local"
+    kind = "members" if grouped and config.networks == "auto" else config.networks  # groups need per-θ members
+    if kind != "members" and grouped:
+        raise CommandError(f"--networks {kind} trains one network for every θ in this process: train one "
+                           "scenario and seed, without --groups or --executor")
+    overrides = networks(kind)
     if config.demos is not None:
         overrides["drqn"] |= demonstrations(config.demos)
-    several = len(scenarios) * len(config.seed) > 1
     jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
                 preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
-    if config.networks != "members" and (len(jobs) > 1 or config.groups > 1 or config.executor != "local"):
-        raise CommandError(f"--networks {config.networks} trains one network for every θ in this process: train one "
-                           "scenario and seed, without --groups or --executor")
     try:
         banks = _train(config, jobs)
     except BankError as e:
@@ -123,13 +126,15 @@ def _summary(job: Job, out: Path, preset: str) -> None:
     import json
 
     from inference.bank import META_FILE
+    from inference.shared import model_kinds
 
     scenario, train_config = job.scenario, job.config
-    metrics = json.loads((out / META_FILE).read_text())["metrics"]
+    meta = json.loads((out / META_FILE).read_text())
+    metrics, drqn_kind, predictor_kind = meta["metrics"], *model_kinds(meta["architecture"])
     n_demos = train_config.drqn.demo_episodes
     demos = f"{n_demos} planner demonstrations per θ per iteration" if n_demos else "no demonstrations"
     print(f"wrote model bank of {scenario.name!r} ({scenario.n_theta} configurations, preset {preset}, seed "
-          f"{train_config.seed}, {train_config.drqn.model} DRQN, {train_config.predictor.model} predictors, "
+          f"{train_config.seed}, {drqn_kind} DRQN, {predictor_kind} predictors, "
           f"{demos}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
@@ -193,7 +198,11 @@ def _check_memory(scenario, train_config, n_members: int, error) -> None:
     replay = n_members * train_config.drqn.replay_episodes * steps * (2 + 1 + 4 + 4)  # + true state (int16 ×2)
     if "restarts" in train_config.drqn.exploration:  # the archive: an episode per (θ, rescued set, cell)
         replay += n_members * scenario.world.n_masks * scenario.world.n_free * steps * (2 + 1 + 4 + 4)
-    episodes = max(train_config.predictor.episodes, train_config.blind.episodes,
+    from inference.training.config import data_episodes, resolve
+
+    pcfg = resolve(scenario, train_config).predictor  # shared predictors hold fewer episodes per θ
+    episodes = max(data_episodes(scenario.n_theta, pcfg, pcfg.episodes),
+                   data_episodes(scenario.n_theta, pcfg, train_config.blind.episodes),
                    train_config.schedule.eval_episodes)
     predictor = n_members * episodes * steps * (8 + 8 + 4)
     needed = replay + predictor
