@@ -32,12 +32,13 @@ def main() -> None:
     from cluster import RayExecutor
     from cluster.jobs import train_sharded
     from inference.bank import load_bank
-    from inference.training import preset, train
+    from inference.training import networks, preset, train
     from recorder import load_scenario
 
     torch.set_num_threads(1)
     scenario = load_scenario(args.scenario)
-    config = preset("quick", seed=0, drqn={"iterations": args.iterations})
+    members = networks("members")  # θ groups train apart: per-θ members
+    config = preset("quick", seed=0, **(members | {"drqn": members["drqn"] | {"iterations": args.iterations}}))
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         t0 = time.perf_counter()

@@ -1,12 +1,13 @@
 """Per-θ members against one shared model (issue 10, "many configurations"): trains a bank with the
-networks of ``--model`` (members: one DRQN and predictor pair per θ; shared: one of each for every θ,
-conditioned on θ's cells; shared-drqn: the DRQN shared, the predictors per θ;
+networks of ``--model`` (auto, the default: the DRQN shared, the predictors per θ up to 64 θ and shared
+beyond; members: one DRQN and predictor pair per θ; shared: one of each for every θ, conditioned on
+θ's cells; shared-drqn: the DRQN shared, the predictors per θ;
 :func:`inference.training.networks`), then prints its wall
 time, the greedy DRQN / planner return per θ (min, mean, θ below 0.9) and, on fresh planner
 recordings at a seed unused in training, the mean over steps 1..horizon of P(true θ) for ``exact``
 and ``learned`` and their ratio.
 
-    python benchmarks/shared_model.py --model shared --out runs/bench/shared [--preset full] [--seed 0]
+    python benchmarks/shared_model.py --model auto --out runs/bench/auto [--preset full] [--seed 0]
         [--scenario rescue] [--episodes 10] [--record-seed 20251213] [--demos N] [--set drqn.iterations=240 ...]
         [--skip-train]
 """
@@ -41,7 +42,7 @@ def mean_p_true(traces, horizon: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--model", choices=NETWORKS, default="shared")
+    parser.add_argument("--model", choices=NETWORKS, default="auto")
     parser.add_argument("--out", type=Path, required=True, help="bank folder to write (or read with --skip-train)")
     parser.add_argument("--scenario", default="rescue")
     parser.add_argument("--preset", default="full")
