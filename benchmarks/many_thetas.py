@@ -1,7 +1,7 @@
 """The exact filter and the rerun timeline at many configurations (issue 10: 512 θ): records
 ``--episodes`` planner recordings per θ of ``--scenario`` (default the 9-binary-cell ``nine``, 512 θ),
 then runs ``percept infer --method exact`` on them as a user would, once per ``--batch-size``, each in
-its own process, and prints its wall time and peak memory (the child's maximum resident set); then
+its own process, and prints its wall time and peak memory (the child's maximum resident set, GiB); then
 once more with ``--rrd`` and prints the timeline's size and logging time.
 
     python benchmarks/many_thetas.py [--scenario benchmarks/scenarios/nine.toml] [--episodes 1]
@@ -25,14 +25,16 @@ from recorder import load_scenario, make_agent, record
 
 
 def run_percept(args: list[str]) -> tuple[float, float]:
-    """Wall seconds and peak resident memory (GB) of one ``percept`` command in its own process."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "percept", "--threads", "1", *args], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    _, status, usage = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    if status != 0:
-        raise SystemExit(f"percept {' '.join(args)} failed: {proc.stderr.read().decode()[-2000:]}")
+    """Wall seconds and peak resident memory (GiB) of one ``percept`` command in its own process."""
+    with tempfile.TemporaryFile() as err:  # a file, not a pipe: a chatty child never blocks on it
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "percept", "--threads", "1", *args], stdout=subprocess.DEVNULL,
+                                stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t0
+        if status != 0:
+            err.seek(0)
+            raise SystemExit(f"percept {' '.join(args)} failed: {err.read().decode()[-2000:]}")
     return wall, usage.ru_maxrss / 2**20  # ru_maxrss is in KiB on Linux
 
 
@@ -55,11 +57,11 @@ def main() -> None:
             wall, peak = run_percept(["infer", str(tmp / "rec"), "--method", "exact", "--batch-size", str(batch),
                                       "--out", str(tmp / f"exact{batch}.parquet")])
             print(f"  percept infer --method exact --batch-size {batch:4d}: {wall:6.1f} s wall (set-up included), "
-                  f"peak memory {peak:.2f} GB")
+                  f"peak memory {peak:.2f} GiB")
         wall, peak = run_percept(["infer", str(tmp / "rec"), "--method", "exact", "--out", str(tmp / "r.parquet"),
                                   "--rrd", str(tmp / "timeline.rrd")])
         size = (tmp / "timeline.rrd").stat().st_size / 2**20
-        print(f"  the same with --rrd: {wall:6.1f} s wall, peak {peak:.2f} GB, timeline {size:.1f} MB for {len(paths)} "
+        print(f"  the same with --rrd: {wall:6.1f} s wall, peak {peak:.2f} GiB, timeline {size:.1f} MB for {len(paths)} "
               f"recordings ({scenario.n_theta} bars per step in the posterior bar chart, "
               f"{sum(scenario.radices)} marginal lines)")
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -172,15 +173,24 @@ class Predictor(nn.Module):
         return self.end(torch.relu(self.end_fc(h)))[..., 0]
 
 
+_DENORMAL = threading.local()  # per thread (the flag is a CPU register's): depth of flush_denormal blocks
+
+
 @contextlib.contextmanager
 def flush_denormal():
     """Flush denormal floats to zero while inside: saturated LSTM gates otherwise produce denormals
-    that make CPU matmuls up to 5x slower."""
-    torch.set_flush_denormal(True)
+    that make CPU matmuls up to 5x slower. Re-entrant: a nested block (a DRQN agent acting inside
+    training) leaves the flag on for the block around it; the outermost block turns it off."""
+    depth = getattr(_DENORMAL, "depth", 0)
+    if depth == 0:
+        torch.set_flush_denormal(True)
+    _DENORMAL.depth = depth + 1
     try:
         yield
     finally:
-        torch.set_flush_denormal(False)
+        _DENORMAL.depth = depth
+        if depth == 0:
+            torch.set_flush_denormal(False)
 
 
 def take_members(module: nn.Module, index: torch.Tensor) -> nn.Module:

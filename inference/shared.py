@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from contextlib import ExitStack, contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -288,14 +288,14 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
     return drqn, predictor, blind
 
 
-def serving(modules: tuple[nn.Module, ...], rows: np.ndarray | None):
+@contextmanager
+def serving(modules: tuple[nn.Module, ...], rows: np.ndarray | None) -> Iterator[None]:
     """A context in which the shared networks ``modules`` serve only their θ ``rows`` (None: all, as they are)."""
-    if rows is None:
-        return nullcontext()
-    stack = ExitStack()
-    for module in modules:
-        stack.enter_context(module.serving(rows))
-    return stack
+    with ExitStack() as stack:
+        if rows is not None:
+            for module in modules:
+                stack.enter_context(module.serving(rows))
+        yield
 
 
 def as_members(module: nn.Module) -> nn.Module:

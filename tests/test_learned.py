@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -453,16 +454,26 @@ def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
     the predictor (each on one thread): weights and curves are bit-identical to a one-thread run."""
     import polars as pl
 
+    from inference.training.pipeline import _Run
+
     config = preset("quick", seed=4, drqn={"iterations": 6, "extra_rounds": 0}, predictor={"steps": 6},
                     blind={"steps": 40}, schedule={"checkpoint_every_s": 0.0})
-    threads = torch.get_num_threads()
+    threads, fit, where = torch.get_num_threads(), _Run.fit, {}
+
+    def recording_fit(self, phase, *args, **kwargs):  # which thread fits which predictor
+        where[(torch_threads, phase)] = threading.current_thread() is threading.main_thread()
+        return fit(self, phase, *args, **kwargs)
+
     try:
-        for n in (1, 2):
-            torch.set_num_threads(n)
-            train(tiny, tmp_path / str(n), config, progress=False)
-            assert torch.get_num_threads() == n
+        _Run.fit = recording_fit
+        for torch_threads in (1, 2):
+            torch.set_num_threads(torch_threads)
+            train(tiny, tmp_path / str(torch_threads), config, progress=False)
+            assert torch.get_num_threads() == torch_threads
     finally:
+        _Run.fit = fit
         torch.set_num_threads(threads)
+    assert where == {(1, "blind"): True, (1, "predictor"): True, (2, "blind"): False, (2, "predictor"): True}
     one, two = (load_bank(tmp_path / str(n), tiny) for n in (1, 2))
     for a, b in ((one.drqn, two.drqn), (one.predictor, two.predictor), (one.blind, two.blind)):
         sa, sb = a.state_dict(), b.state_dict()

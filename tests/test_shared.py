@@ -270,7 +270,7 @@ def test_episode_store_fills_and_samples_rows_on_their_own(tiny):
     stored = {(r, tuple(store.z[r, i, : tiny.horizon + 1].tolist())) for r in rows for i in range(store.size[r])}
     for j, r in enumerate(rows):
         assert all((r, tuple(z[j, b, : tiny.horizon + 1].tolist())) in stored for b in range(16))
-        if ep.terminated[j].any():
+        if store.terminated[r, : store.size[r]].any():  # success replay: the first 4 drawn among those that ended
             assert terminated[j, :4].all()
     with pytest.raises(ValueError, match="no stored episode"):
         store.sample(2, MemberDraws(0, (1,), np.array([0, 1])), rows=np.array([0, 1]))
@@ -288,11 +288,12 @@ def test_shared_networks_train_on_a_subset_of_theta_per_step(tmp_path):
     train(scenario, tmp_path / "bank", preset("quick", seed=1, blind={"steps": 2}, **overrides), progress=False)
     curves = pl.read_parquet(tmp_path / "bank" / "curves.parquet")
     drqn = curves.filter(pl.col("phase") == "drqn").sort("step", "theta")
-    trained = ~np.isnan(drqn["episode_return"].to_numpy().reshape(9, scenario.n_theta))
+    trained = drqn["episode_return"].is_not_null().to_numpy().reshape(9, scenario.n_theta)
     assert (trained.sum(1) == 2).all()
     assert (trained.reshape(3, 3, scenario.n_theta).sum(1) == 1).all()  # an epoch: 3 iterations of 2 of 6 θ
     pred = curves.filter(pl.col("phase") == "predictor").sort("step", "theta")
-    assert (~np.isnan(pred["predictor_ce"].to_numpy().reshape(4, scenario.n_theta))).sum(1).tolist() == [4, 2, 4, 2]
+    trained = pred["predictor_ce"].is_not_null().to_numpy().reshape(4, scenario.n_theta)  # untrained θ: null
+    assert trained.sum(1).tolist() == [3, 3, 3, 3]  # 6 θ in shares of at most 4: two even shares per epoch
     meta = json.loads((tmp_path / "bank" / META_FILE).read_text())
     assert meta["train_config"]["drqn"]["theta_batch"] == 2
     assert len(meta["metrics"]["greedy_return_ratio"]) == scenario.n_theta

@@ -295,13 +295,14 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
 def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
     """The θ (sorted positions) a shared network trains on at ``step`` of a phase (``key``): with a
     ``theta_batch`` below ``n_theta``, the step's share of a permutation of every θ drawn per epoch of
-    ⌈Θ / theta_batch⌉ steps (each θ once per epoch); None: every θ."""
+    ⌈Θ / theta_batch⌉ steps (each θ once per epoch, the shares as even as can be, none above
+    ``theta_batch``); None: every θ."""
     if theta_batch <= 0 or theta_batch >= n_theta:
         return None
     per_epoch = -(-n_theta // theta_batch)
     epoch, at = divmod(step, per_epoch)
     order = np.random.default_rng([int(seed), *key, epoch]).permutation(n_theta)
-    return np.sort(order[at * theta_batch: (at + 1) * theta_batch])
+    return np.sort(np.array_split(order, per_epoch)[at])
 
 
 def data_episodes(n_theta: int, config: PredictorConfig, episodes: int) -> int:

@@ -175,6 +175,5 @@ class EpisodeStore:
     def load_state_dict(self, d: dict) -> None:
         for k in self._keys():
             getattr(self, k).copy_(d[k])
-        n = len(self.size)  # a checkpoint of one fill level for every θ holds plain integers
-        self.size = np.broadcast_to(np.asarray(d["size"], dtype=np.int64), (n,)).copy()
-        self.ptr = np.broadcast_to(np.asarray(d["ptr"], dtype=np.int64), (n,)).copy()
+        self.size = np.asarray(d["size"], dtype=np.int64).copy()
+        self.ptr = np.asarray(d["ptr"], dtype=np.int64).copy()

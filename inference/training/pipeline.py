@@ -51,7 +51,8 @@ from .rl import QLearner
 CURVES_FILE = "curves.parquet"
 CHECKPOINT_FILE = "checkpoint.pt"
 PART_FILE = "part.json"  # a part's metadata, beside its weights (see :func:`save_part`)
-CHECKPOINT_FORMAT = 2  # 2: per-θ draws and initial values (:mod:`.draws`); a run of 1 cannot continue exactly
+CHECKPOINT_FORMAT = 3  # 2: per-θ draws and initial values (:mod:`.draws`); 3: per-θ replay fill, θ shares of shared
+# networks, the defaults of issue 10; a run of an earlier format cannot continue exactly
 PHASES = ("drqn", "predictor", "blind")
 
 
@@ -102,6 +103,7 @@ class _Run:
         self.best: dict | None = None  # during the per-θ check: the best version of every member so far
         self.t_start = self.last_ckpt = time.perf_counter()
         self.lock, self.stop = threading.Lock(), threading.Event()  # for a fit beside the others (see run)
+        self.beside = None  # that fit's future while it runs
 
     def draws(self, *key: int, rows: np.ndarray | None = None) -> MemberDraws:
         """The random numbers of one step (``key``: phase, step), per member (see :mod:`.draws`; of the
@@ -133,7 +135,7 @@ class _Run:
         ck = read_torch_checkpoint(path)
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept resumes {CHECKPOINT_FORMAT}: "
-                            f"the checkpoint was written by an earlier percept whose random draws differ, so the run "
+                            f"the checkpoint was written by an earlier percept whose training differs, so the run "
                             f"cannot continue exactly; train anew without --resume")
         if ck.get("scenario_sha256") != self.scenario.sha256:
             raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
@@ -161,6 +163,8 @@ class _Run:
 
     def checkpoint(self, force: bool = False) -> None:
         """Save everything (atomically) and the curves, at most every ``checkpoint_every_s`` unless ``force``."""
+        if self.beside is not None and self.beside.done() and self.beside.exception() is not None:
+            raise self.beside.exception()  # the fit beside failed: stop now, not after the other phases
         if not force and time.perf_counter() - self.last_ckpt <= self.config.schedule.checkpoint_every_s:
             return
         with self.lock:  # a fit beside (see :meth:`run`) does not step while its state is saved
@@ -189,7 +193,7 @@ class _Run:
 
     def run(self, resume: bool) -> Path:
         """Every phase. The blind predictor's data and fit do not depend on the DRQN, so with two torch
-        threads or more it is fitted on a thread of its own beside phases 1-2 (each on one thread; torch
+        threads (a 2-core machine's) it is fitted on a thread of its own beside phases 1-2 (each on one thread; torch
         releases the GIL inside its ops): the bank is the same as one thread's, bit for bit."""
         self.out.mkdir(parents=True, exist_ok=True)
         if resume:
@@ -200,11 +204,11 @@ class _Run:
         blind_data.fill(self.scenario, make_agent(blind_cfg.agent, self.scenario, self.eta, **options), E.BLIND,
                         self.config.seed, self.members)
         threads = torch.get_num_threads()
-        pool = ThreadPoolExecutor(1) if threads >= 2 else None
+        pool = ThreadPoolExecutor(1) if threads == 2 else None  # more threads: each phase uses them all
         try:
             if pool is not None:
                 torch.set_num_threads(1)
-                beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
+                self.beside = beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
             self.train_drqn()
             data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
             data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
@@ -212,9 +216,10 @@ class _Run:
             if pool is None:
                 self.fit("blind", blind_data, 6)
             else:
-                while not wait([beside], timeout=self.config.schedule.checkpoint_every_s).done:
+                while not wait([beside], timeout=max(1.0, self.config.schedule.checkpoint_every_s)).done:
                     self.checkpoint()
                 beside.result()  # its error, if any
+                self.beside = None
         finally:
             if pool is not None:
                 self.stop.set()  # an interrupted run: the fit beside ends after its step
@@ -383,7 +388,7 @@ class _Run:
         run's lock, which a checkpoint takes too, so a fit may run on a thread beside the others; only the
         main thread (``position`` 0) writes checkpoints."""
         fit = self.fits[phase]
-        with self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
+        with flush_denormal(), self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
             for step in range(self.done[phase], fit.steps):
                 if self.stop.is_set():
                     return
@@ -467,7 +472,8 @@ def check_members(scenario: Scenario, members: Sequence[int] | None) -> np.ndarr
 
 def write_curves(path: Path, curves: dict[str, dict[str, list]], members: np.ndarray | None = None) -> None:
     """Training curves as parquet: one row per (phase, step, θ), a column per logged name (a scalar
-    logged per step, such as ε, repeats over θ); ``members``: the θ of the per-θ columns (default 0..)."""
+    logged per step, such as ε, repeats over θ; null for a θ the step did not train, with a shared
+    network's θ shares); ``members``: the θ of the per-θ columns (default 0..)."""
     import polars as pl
 
     frames = []
@@ -482,6 +488,6 @@ def write_curves(path: Path, curves: dict[str, dict[str, list]], members: np.nda
                 "theta": np.tile(thetas, n)}
         for k, a in arrays.items():
             data[k] = (a if a.ndim == 2 else np.repeat(a[:, None], n_theta, axis=1)).reshape(-1)
-        frames.append(pl.DataFrame(data))
+        frames.append(pl.DataFrame(data).with_columns(pl.col(pl.Float64).fill_nan(None)))  # θ not trained: null
     if frames:
         pl.concat(frames, how="diagonal_relaxed").write_parquet(path)
