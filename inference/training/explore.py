@@ -130,7 +130,6 @@ class Archive:
         Returns (z, actions, rewards, pos, rescued) rows [Θ, n, ...] and cut [Θ, n] (0 where θ has
         nothing archived)."""
         r = torch.arange(self.cut.shape[0]) if rows is None else torch.as_tensor(rows, dtype=torch.long)
-        n = len(r)
         # numpy's pow is computed alike at every position (torch's vector loops round a tail differently)
         w = torch.from_numpy(np.where(self.cut[r].numpy() > 0,
                                       np.power(counts.counts[r].double().clamp(min=1.0).numpy(), -self.power), 0.0))
