@@ -69,3 +69,30 @@ def tiny_bank(tmp_path_factory, tiny):
 
 def rng(seed: int = 0) -> np.random.Generator:
     return np.random.default_rng(seed)
+
+
+def assert_matches_reference(drqn, pred, z, actions, lstm, linear, embedding, no_action: int):
+    """A DRQN and a predictor over every θ, ``z`` and ``actions`` [Θ, B, T], equal a plain per-θ
+    reading in every θ: ``lstm(module, θ, z[θ])`` a reference LSTM's outputs, ``linear(layer, θ, x)``
+    a reference affine layer, ``embedding(θ)`` θ's action embedding table. Returns the batched Q."""
+    import torch
+
+    with torch.no_grad():
+        q, _ = drqn(z)
+        h, _ = pred(z)
+        logits, mean = pred.heads(h, actions)
+        logits_all, _ = pred.heads(h)
+        end = pred.end_logit(h)
+        for m in range(z.shape[0]):
+            hq = lstm(drqn.lstm, m, z[m])
+            assert torch.allclose(q[m], linear(drqn.q, m, torch.relu(linear(drqn.fc, m, hq))), atol=1e-5)
+            hp = lstm(pred.lstm, m, z[m])
+            assert torch.allclose(h[m], hp, atol=1e-5)
+            feat = torch.relu(linear(pred.fc, m, hp) + embedding(m)[actions[m]])
+            assert torch.allclose(logits[m], linear(pred.categorical, m, feat), atol=1e-5)
+            assert torch.allclose(mean[m], linear(pred.mean, m, feat), atol=1e-5)
+            ref_end = linear(pred.end, m, torch.relu(linear(pred.end_fc, m, hp)))[..., 0]
+            assert torch.allclose(end[m], ref_end, atol=1e-5)
+            feat_none = torch.relu(linear(pred.fc, m, hp) + embedding(m)[no_action])
+            assert torch.allclose(logits_all[m, :, :, no_action], linear(pred.categorical, m, feat_none), atol=1e-5)
+    return q

@@ -17,7 +17,7 @@ from inference.training import demonstrations, networks, preset, train
 from recorder import make_agent, parse_scenario, read, record
 from recorder.agents import boltzmann
 
-from conftest import TINY
+from conftest import TINY, assert_matches_reference
 
 MEMBERS = networks("members")  # per-θ members: what θ groups trained apart must equal
 
@@ -51,26 +51,11 @@ def test_ensemble_matches_per_theta_reference():
     drqn, pred = DRQN(n_theta, n_cells, hidden=8, head_hidden=6, seed=3), Predictor(n_theta, n_cells, 8, 6, seed=3)
     z = torch.randint(0, n_cells, (n_theta, b, t))
     actions = torch.randint(0, 4, (n_theta, b, t))
+    q = assert_matches_reference(drqn, pred, z, actions, lambda lstm, m, x: ReferenceLSTM(lstm, m)(x), linear,
+                                 lambda m: pred.action_embedding[m], NO_ACTION)
     with torch.no_grad():
-        q, _ = drqn(z)
-        h, _ = pred(z)
-        logits, mean = pred.heads(h, actions)
-        logits_all, _ = pred.heads(h)
-        end = pred.end_logit(h)
         q_half, state = drqn(z[:, :, :2])  # explicit state: two calls equal one
         q_rest, _ = drqn(z[:, :, 2:], state)
-        for m in range(n_theta):
-            hq = ReferenceLSTM(drqn.lstm, m)(z[m])
-            ref_q = linear(drqn.q, m, torch.relu(linear(drqn.fc, m, hq)))
-            assert torch.allclose(q[m], ref_q, atol=1e-5)
-            hp = ReferenceLSTM(pred.lstm, m)(z[m])
-            assert torch.allclose(h[m], hp, atol=1e-5)
-            feat = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][actions[m]])
-            assert torch.allclose(logits[m], linear(pred.categorical, m, feat), atol=1e-5)
-            assert torch.allclose(mean[m], linear(pred.mean, m, feat), atol=1e-5)
-            assert torch.allclose(end[m], linear(pred.end, m, torch.relu(linear(pred.end_fc, m, hp)))[..., 0], atol=1e-5)
-            feat_none = torch.relu(linear(pred.fc, m, hp) + pred.action_embedding[m][NO_ACTION])
-            assert torch.allclose(logits_all[m, :, :, NO_ACTION], linear(pred.categorical, m, feat_none), atol=1e-5)
         assert torch.allclose(torch.cat([q_half, q_rest], dim=2), q, atol=1e-6)
         picked = take_members(drqn, torch.tensor([2, 0, 2]))
         q_picked, _ = picked(z[[2, 0, 2]])

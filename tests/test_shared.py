@@ -17,7 +17,7 @@ from inference.shared import SharedDRQN, SharedPredictor, theta_features
 from inference.training import demonstrations, networks, preset, train
 from recorder import make_agent, parse_scenario, read, record
 
-from conftest import TINY
+from conftest import TINY, assert_matches_reference
 from test_learned import TINY_EXIT
 
 
@@ -62,25 +62,12 @@ def test_shared_models_match_a_per_theta_reference_and_their_member_form(tiny):
     drqn, pred = SharedDRQN(f, n_cells, hidden=8, head_hidden=6, seed=3), SharedPredictor(f, n_cells, 8, 6, seed=3)
     z = torch.randint(0, n_cells, (n, b, t), generator=torch.Generator().manual_seed(0))
     actions = torch.randint(0, 4, (n, b, t), generator=torch.Generator().manual_seed(1))
+    q = assert_matches_reference(drqn, pred, z, actions, lambda lstm, m, x: reference_lstm(lstm, f, m, x),
+                                 lambda layer, m, x: linear(layer, f, m, x), lambda m: pred.action_embedding, NO_ACTION)
     with torch.no_grad():
-        q, _ = drqn(z)
         h, _ = pred(z)
         logits, mean = pred.heads(h, actions)
-        logits_all, _ = pred.heads(h)
         end = pred.end_logit(h)
-        for m in range(n):
-            hq = reference_lstm(drqn.lstm, f, m, z[m])
-            ref_q = linear(drqn.q, f, m, torch.relu(linear(drqn.fc, f, m, hq)))
-            assert torch.allclose(q[m], ref_q, atol=1e-5)
-            hp = reference_lstm(pred.lstm, f, m, z[m])
-            assert torch.allclose(h[m], hp, atol=1e-5)
-            feat = torch.relu(linear(pred.fc, f, m, hp) + pred.action_embedding[actions[m]])
-            assert torch.allclose(logits[m], linear(pred.categorical, f, m, feat), atol=1e-5)
-            assert torch.allclose(mean[m], linear(pred.mean, f, m, feat), atol=1e-5)
-            ref_end = linear(pred.end, f, m, torch.relu(linear(pred.end_fc, f, m, hp)))[..., 0]
-            assert torch.allclose(end[m], ref_end, atol=1e-5)
-            feat_none = torch.relu(linear(pred.fc, f, m, hp) + pred.action_embedding[NO_ACTION])
-            assert torch.allclose(logits_all[m, :, :, NO_ACTION], linear(pred.categorical, f, m, feat_none), atol=1e-5)
         q_half, state = drqn(z[:, :, :2])
         q_rest, _ = drqn(z[:, :, 2:], state)
         assert torch.allclose(torch.cat([q_half, q_rest], dim=2), q, atol=1e-6)

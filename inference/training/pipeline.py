@@ -105,19 +105,21 @@ class _Run:
         self.lock, self.stop = threading.Lock(), threading.Event()  # for a fit beside the others (see run)
         self.beside = None  # that fit's future while it runs
 
+    def _members(self, rows: np.ndarray | None) -> np.ndarray:
+        """The θ of this run at positions ``rows`` (None: all of them)."""
+        return self.members if rows is None else self.members[rows]
+
     def draws(self, *key: int, rows: np.ndarray | None = None) -> MemberDraws:
         """The random numbers of one step (``key``: phase, step), per member (see :mod:`.draws`; of the
         members at ``rows``, default all)."""
-        return MemberDraws(self.config.seed, key, self.members if rows is None else self.members[rows])
+        return MemberDraws(self.config.seed, key, self._members(rows))
 
     def episodes(self, agent, n_per_theta: int, first: int, restart=None, rows: np.ndarray | None = None) -> Episodes:
-        members = self.members if rows is None else self.members[rows]
-        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, members)
+        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, self._members(rows))
 
     def drqn_agent(self, rows: np.ndarray | None = None, **options) -> DrqnAgent:
         """The DRQN being trained as an agent (of the members at ``rows``, within their ``serving``)."""
-        return DrqnAgent(self.scenario, model=self.drqn, members=self.members if rows is None else self.members[rows],
-                         **options)
+        return DrqnAgent(self.scenario, model=self.drqn, members=self._members(rows), **options)
 
     def rows(self, model, theta_batch: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
         """The θ a shared ``model`` trains on at this step (see :func:`.config.theta_rows`); None: every θ
@@ -399,9 +401,8 @@ class _Run:
                     self.log(phase, step=step, **{k: self._per_theta(v, rows) for k, v in losses.items()})
                     self.done[phase] = step + 1
                 bar.update(1)
-                bar.set_postfix(ce=f"{np.nanmean(losses['predictor_ce']):.3f}",
-                                mse=f"{np.nanmean(losses['predictor_mse']):.3f}",
-                                end=f"{np.nanmean(losses['predictor_end_bce']):.3f}")
+                bar.set_postfix(ce=f"{losses['predictor_ce'].mean():.3f}", mse=f"{losses['predictor_mse'].mean():.3f}",
+                                end=f"{losses['predictor_end_bce'].mean():.3f}")
                 if position == 0:
                     self.checkpoint()
         fit.model.eval().requires_grad_(False)

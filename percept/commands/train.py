@@ -6,7 +6,7 @@ groups on an executor and merged (the same bank)."""
 
 from __future__ import annotations
 
-import sys
+import warnings
 
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -99,9 +99,9 @@ def run(config: Config) -> int:
     grouped = several or config.groups > 1 or config.executor != "local"
     kind = "members" if grouped and config.networks == "auto" else config.networks  # groups need per-θ members
     if grouped and config.networks == "auto":
-        print("note: --groups, --executor ray and several banks train per-θ members (a shared DRQN trains in one "
-              "process); from reward alone per-θ members reach the planner's return in fewer θ (docs/learned.md), "
-              "--demos 2 is the aid", file=sys.stderr)
+        warnings.warn("--groups, --executor ray and several banks train per-θ members (a shared DRQN trains in one "
+                      "process); from reward alone per-θ members reach the planner's return in fewer θ "
+                      "(docs/learned.md), --demos 2 is the aid")
     if kind != "members" and grouped:
         raise CommandError(f"--networks {kind} trains one network for every θ in this process: train one "
                            "scenario and seed, without --groups or --executor")
