@@ -49,12 +49,93 @@ class MemberInit:
         return nn.Parameter(torch.stack([(torch.rand(shape, generator=g) * 2 - 1) * bound for g in self.generators]))
 
 
+def _recur(gx: torch.Tensor, w_h: torch.Tensor, h: torch.Tensor, c: torch.Tensor, keep: bool):
+    """The recurrence of :func:`lstm_recurrence` with autograd off: the outputs [G, T, N, H] and c_T,
+    and with ``keep`` what the backward pass reads: the gate activations [G, T, N, 4H] (i, f, g, o
+    after their nonlinearities), the cell states and their tanh [G, T, N, H]."""
+    g_, t, n, four = gx.shape
+    hd = four // 4
+    hs = gx.new_empty(g_, t, n, hd)
+    acts, cs, tcs = (gx.new_empty(g_, t, n, x) for x in (four, hd, hd)) if keep else (None, None, None)
+    for k in range(t):
+        g = torch.baddbmm(gx[:, k], h, w_h)  # [G, N, 4H]
+        g[..., :2 * hd].sigmoid_()
+        g[..., 2 * hd: 3 * hd].tanh_()
+        g[..., 3 * hd:].sigmoid_()
+        c = torch.mul(g[..., hd: 2 * hd], c, out=cs[:, k] if keep else None).addcmul_(g[..., :hd], g[..., 2 * hd: 3 * hd])
+        tc = torch.tanh(c, out=tcs[:, k] if keep else None)
+        h = torch.mul(g[..., 3 * hd:], tc, out=hs[:, k])
+        if keep:
+            acts[:, k] = g
+    return hs, c, acts, cs, tcs
+
+
+class _LSTMRecurrence(torch.autograd.Function):
+    """The recurrence with a hand-written backward pass: the gates' gradients of every step go into one
+    tensor, so the recurrent weights' gradient is one batched matmul over the whole sequence (autograd
+    adds T small ones), and no graph is recorded per step. Tensors are [G, T, N, ...]."""
+
+    @staticmethod
+    def forward(ctx, gx, w_h, h0, c0):
+        hs, c, acts, cs, tcs = _recur(gx, w_h, h0, c0, keep=True)
+        ctx.save_for_backward(w_h, h0, c0, hs, acts, cs, tcs)
+        return hs, c
+
+    @staticmethod
+    def backward(ctx, d_hs, d_c):
+        w_h, h0, c0, hs, acts, cs, tcs = ctx.saved_tensors
+        g_, t, n, hd = hs.shape
+        d_hs = torch.zeros_like(hs) if d_hs is None else d_hs
+        dgates = torch.empty_like(acts)  # [G, T, N, 4H]: ∂ / ∂(gate inputs) of every step
+        dc = torch.zeros_like(c0) if d_c is None else d_c.clone()
+        w_t = w_h.transpose(1, 2).contiguous()
+        dh, u = torch.empty_like(c0), torch.empty_like(c0)
+        for k in range(t - 1, -1, -1):  # step by step, on tensors that stay in cache
+            a, d = acts[:, k].view(g_, n, 4, hd), dgates[:, k].view(g_, n, 4, hd)
+            i, f, gg, o = a.unbind(2)
+            if k == t - 1:
+                dh.copy_(d_hs[:, k])
+            else:
+                torch.baddbmm(d_hs[:, k], dgates[:, k + 1], w_t, out=dh)
+            torch.addcmul(_ONE, tcs[:, k], tcs[:, k], value=-1, out=u).mul_(o)  # ∂h / ∂c = o (1 - tanh² c)
+            dc.addcmul_(dh, u)
+            torch.addcmul(a, a, a, value=-1, out=d)  # σ' = σ (1 - σ) of i, f, o
+            torch.addcmul(_ONE, gg, gg, value=-1, out=d[:, :, 2])  # tanh' = 1 - tanh² of g
+            d[:, :, 0].mul_(gg).mul_(dc)  # ∂c / ∂i = g
+            d[:, :, 1].mul_(cs[:, k - 1] if k else c0).mul_(dc)  # ∂c / ∂f = c_prev
+            d[:, :, 2].mul_(i).mul_(dc)  # ∂c / ∂g = i
+            d[:, :, 3].mul_(tcs[:, k]).mul_(dh)  # ∂h / ∂o = tanh c
+            dc.mul_(f)
+        d_h0 = torch.bmm(dgates[:, 0], w_t)
+        h_prev = torch.cat([h0[:, None], hs[:, :-1]], dim=1).view(g_, t * n, hd)
+        d_w = torch.bmm(h_prev.transpose(1, 2), dgates.view(g_, t * n, 4 * hd))
+        return dgates, d_w, d_h0, dc
+
+
+_ONE = torch.tensor(1.0)
+
+
+def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor
+                    ) -> tuple[torch.Tensor, LSTMState]:
+    """An LSTM's recurrence for G independent weight sets at once: gate inputs ``gx`` [G, T, N, 4H]
+    (the input's and the bias's share, for the whole sequence), recurrent weights ``w_h``
+    [G, H, 4H], initial state ``h0``, ``c0`` [G, N, H]. Returns (outputs h_1..h_T [G, N, T, H], (h_T, c_T)).
+    Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`. With gradients, a hand-written backward
+    pass (:class:`_LSTMRecurrence`); without, the same loop with nothing kept for it."""
+    gx = gx.contiguous()
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (gx, w_h, h0, c0)):
+        hs, c = _LSTMRecurrence.apply(gx, w_h, h0, c0)
+    else:
+        hs, c, *_ = _recur(gx, w_h, h0, c0, keep=False)
+    return hs.transpose(1, 2), (hs[:, -1], c)
+
+
 class EnsembleLSTM(nn.Module):
     """Θ independent single-layer LSTMs over a discrete input in 0..n_inputs-1.
 
     The input's one-hot product with W_ih is an embedding lookup, done for the whole sequence at
-    once; the recurrence is one ``baddbmm`` per step over weights [Θ, H, 4H]. Gate order (i, f, g, o)
-    as in :class:`torch.nn.LSTM`.
+    once; the recurrence (:func:`lstm_recurrence`) is one ``baddbmm`` per step over weights [Θ, H, 4H].
+    Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`.
     """
 
     def __init__(self, n_inputs: int, hidden: int, init: MemberInit):
@@ -77,17 +158,12 @@ class EnsembleLSTM(nn.Module):
         n, b, t = z.shape
         h, c = self.initial_state(b) if state is None else state
         n_inputs = self.w_x.shape[1]
-        offsets = (torch.arange(n) * n_inputs)[:, None, None]
-        gx = F.embedding(z + offsets, self.w_x.reshape(n * n_inputs, -1)) + self.bias[:, :, None]  # [Θ, B, T, 4H]
-        hd = self.hidden
-        outs = []
-        for gx_k in gx.unbind(2):  # unbind: one backward op for the whole sequence
-            g = torch.baddbmm(gx_k, h, self.w_h)  # [Θ, B, 4H]
-            s = torch.sigmoid(g)
-            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
-            h = s[..., 3 * hd:] * torch.tanh(c)
-            outs.append(h)
-        return torch.stack(outs, dim=2), (h, c)
+        zt = z.transpose(1, 2) + (torch.arange(n) * n_inputs)[:, None, None]  # [Θ, T, B] rows of the members' tables
+        if b * t >= n_inputs:  # gate inputs from one lookup in a table of W_ih rows plus the bias (the same sums)
+            gx = F.embedding(zt, (self.w_x + self.bias).reshape(n * n_inputs, -1))
+        else:  # a short sequence: fewer sums without the table
+            gx = F.embedding(zt, self.w_x.reshape(n * n_inputs, -1)) + self.bias[:, None]
+        return lstm_recurrence(gx, self.w_h, h, c)  # gx [Θ, T, B, 4H]
 
 
 class EnsembleLinear(nn.Module):

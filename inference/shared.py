@@ -36,7 +36,7 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import DRQN, N_ACTIONS, LSTMState, Predictor
+from .models import DRQN, N_ACTIONS, LSTMState, Predictor, lstm_recurrence
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -79,19 +79,19 @@ class SharedLSTM(nn.Module):
         n, b, t = z.shape
         hd = self.hidden
         if state is None:
-            h, c = torch.zeros(n * b, hd), torch.zeros(n * b, hd)
+            h, c = torch.zeros(1, n * b, hd), torch.zeros(1, n * b, hd)
         else:
-            h, c = (s.reshape(n * b, hd) for s in state)
-        gx = F.embedding(z, self.w_x) + self.theta_bias(features)[:, None, None]  # [Θ, B, T, 4H]
-        gx = gx.reshape(n * b, t, 4 * hd)
-        outs = []
-        for gx_k in gx.unbind(1):
-            g = torch.addmm(gx_k, h, self.w_h)  # [Θ·B, 4H]: one matmul for every θ
-            s = torch.sigmoid(g)
-            c = s[:, hd: 2 * hd] * c + s[:, :hd] * torch.tanh(g[:, 2 * hd: 3 * hd])
-            h = s[:, 3 * hd:] * torch.tanh(c)
-            outs.append(h)
-        return torch.stack(outs, dim=1).reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
+            h, c = (s.reshape(1, n * b, hd) for s in state)
+        zt = z.permute(2, 0, 1)  # [T, Θ, B]
+        bias = self.theta_bias(features)[:, None]  # [Θ, 1, 4H]
+        if b * t >= self.w_x.shape[0]:  # one lookup in a table of W_ih rows plus θ's bias per θ (the same sums)
+            offsets = (torch.arange(n) * self.w_x.shape[0])[:, None]
+            gx = F.embedding(zt + offsets, (self.w_x + bias).reshape(-1, 4 * hd))
+        else:  # a short sequence: fewer sums without the table
+            gx = F.embedding(zt, self.w_x) + bias
+        out, (h, c) = lstm_recurrence(gx.reshape(1, t, n * b, 4 * hd), self.w_h[None], h, c)  # one matmul per
+        # step for every θ
+        return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state dict of the equivalent :class:`~inference.models.EnsembleLSTM` of Θ members."""

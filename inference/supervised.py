@@ -24,6 +24,7 @@ from recorder.storage import location
 from .bank import META_FILE as BANK_META_FILE
 from .bank import BankError, check_tensors, read_model_files, shipped_bank, write_model_files
 from .methods import register_method
+from .models import flush_denormal
 
 WEIGHTS_FILE = "supervised.safetensors"
 META_FILE = "supervised.json"
@@ -71,26 +72,38 @@ def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thet
     mask = (steps <= torch.as_tensor(length)[:, None]).float()  # [E, T+1] observations 0..T
     labels = torch.as_tensor(thetas, dtype=torch.long)
     losses = []
-    for _ in range(config.epochs):
-        order = gen.permutation(len(z))
-        total = 0.0
-        for lo in range(0, len(order), config.batch_size):
-            idx = torch.as_tensor(order[lo: lo + config.batch_size])
-            t_max = int(length[idx.numpy()].max()) + 1
-            logits, _ = model(zt[idx, :t_max])
-            ce = nn.functional.cross_entropy(logits.reshape(-1, scenario.n_theta),
-                                             labels[idx, None].expand(-1, t_max).reshape(-1), reduction="none")
-            m = mask[idx, :t_max].reshape(-1)
-            loss = (ce * m).sum() / m.sum()
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            total += float(loss.detach()) * len(idx)
-        losses.append(total / len(order))
-        if progress is not None:
-            progress(1)
+    threads = torch.get_num_threads()
+    try:  # one thread: its steps are too small to share (passive OpenMP threads sleep between them)
+        torch.set_num_threads(1)
+        with flush_denormal():  # saturated LSTM gates make denormals, and slow matmuls
+            for _ in range(config.epochs):
+                losses.append(_epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta))
+                if progress is not None:
+                    progress(1)
+    finally:
+        torch.set_num_threads(threads)
     model.eval()
     return model, losses
+
+
+def _epoch(model: Classifier, opt, gen: np.random.Generator, zt: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor,
+           length: np.ndarray, config: SupervisedConfig, n_theta: int) -> float:
+    """One pass over the trajectories in a random order; the mean loss per trajectory."""
+    order = gen.permutation(len(zt))
+    total = 0.0
+    for lo in range(0, len(order), config.batch_size):
+        idx = torch.as_tensor(order[lo: lo + config.batch_size])
+        t_max = int(length[idx.numpy()].max()) + 1
+        logits, _ = model(zt[idx, :t_max])
+        ce = nn.functional.cross_entropy(logits.reshape(-1, n_theta), labels[idx, None].expand(-1, t_max).reshape(-1),
+                                         reduction="none")
+        m = mask[idx, :t_max].reshape(-1)
+        loss = (ce * m).sum() / m.sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        total += float(loss.detach()) * len(idx)
+    return total / len(order)
 
 
 @dataclass(frozen=True)

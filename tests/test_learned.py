@@ -435,32 +435,95 @@ def test_filter_equals_module_reference(tiny_bank, tiny, tiny_recordings, option
 
 def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
     """With two torch threads the blind predictor is fitted on a thread of its own beside the DRQN and
-    the predictor (each on one thread): weights and curves are bit-identical to a one-thread run."""
+    the predictor (each on one thread), and the per-θ predictor in two θ halves, one per thread, with a
+    checkpoint between steps: weights and curves are bit-identical to a one-thread run."""
     import polars as pl
 
-    from inference.training.pipeline import _Run
+    from inference.training.pipeline import _Run, _Split
 
     config = preset("quick", seed=4, drqn={"iterations": 6, "extra_rounds": 0}, predictor={"steps": 6},
                     blind={"steps": 40}, schedule={"checkpoint_every_s": 0.0})
-    threads, fit, where = torch.get_num_threads(), _Run.fit, {}
+    threads, fit, split_step, where, halves = torch.get_num_threads(), _Run.fit, _Split.step, {}, []
 
     def recording_fit(self, phase, *args, **kwargs):  # which thread fits which predictor
         where[(torch_threads, phase)] = threading.current_thread() is threading.main_thread()
         return fit(self, phase, *args, **kwargs)
 
+    def recording_step(self, *args, **kwargs):
+        halves.append([part.tolist() for part in self.parts])
+        return split_step(self, *args, **kwargs)
+
     try:
-        _Run.fit = recording_fit
+        _Run.fit, _Split.step = recording_fit, recording_step
         for torch_threads in (1, 2):
             torch.set_num_threads(torch_threads)
             train(tiny, tmp_path / str(torch_threads), config, progress=False)
             assert torch.get_num_threads() == torch_threads
     finally:
-        _Run.fit = fit
+        _Run.fit, _Split.step = fit, split_step
         torch.set_num_threads(threads)
     assert where == {(1, "blind"): True, (1, "predictor"): True, (2, "blind"): False, (2, "predictor"): True}
-    one, two = (load_bank(tmp_path / str(n), tiny) for n in (1, 2))
-    for a, b in ((one.drqn, two.drqn), (one.predictor, two.predictor), (one.blind, two.blind)):
-        sa, sb = a.state_dict(), b.state_dict()
-        assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert halves == [[[0, 1, 2], [3, 4, 5]]] * 6  # the 2-thread run's predictor steps, in θ halves
+
+    checkpoint = _Run.checkpoint
+
+    def stop_in_the_predictor_phase(self, force=False):  # Ctrl-C just after the checkpoint of predictor step 3
+        checkpoint(self, force)
+        if self.done["predictor"] == 3 and not force:
+            raise KeyboardInterrupt
+
+    try:  # the split fit resumed from a checkpoint: its halves start from their share of Adam's state
+        torch.set_num_threads(2)
+        _Run.checkpoint = stop_in_the_predictor_phase
+        with pytest.raises(KeyboardInterrupt):
+            train(tiny, tmp_path / "resumed", config, progress=False)
+        _Run.checkpoint = checkpoint
+        train(tiny, tmp_path / "resumed", config, resume=True, progress=False)
+    finally:
+        _Run.checkpoint = checkpoint
+        torch.set_num_threads(threads)
+    one, two, resumed = (load_bank(tmp_path / str(n), tiny) for n in (1, 2, "resumed"))
+    for other in (two, resumed):
+        for a, b in ((one.drqn, other.drqn), (one.predictor, other.predictor), (one.blind, other.blind)):
+            sa, sb = a.state_dict(), b.state_dict()
+            assert all(torch.equal(sa[k], sb[k]) for k in sa)
     curves = [pl.read_parquet(tmp_path / str(n) / "curves.parquet").sort("phase", "step", "theta") for n in (1, 2)]
     assert curves[0].equals(curves[1]) and curves[0].filter(pl.col("phase") == "blind").height == 40 * tiny.n_theta
+
+
+def test_lstm_recurrence_matches_autograd_of_the_plain_loop():
+    """The hand-written backward pass of the LSTM recurrence gives autograd's gradients of the plain
+    per-step loop (float64, for every input: gate inputs, recurrent weights, initial state), and its
+    outputs are the loop's; gradcheck agrees."""
+    from inference.models import lstm_recurrence
+
+    def plain(gx, w_h, h, c):  # the recurrence as written before, step by step under autograd
+        hd, outs = w_h.shape[1], []
+        for gx_k in gx.unbind(1):
+            g = torch.baddbmm(gx_k, h, w_h)
+            s = torch.sigmoid(g)
+            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
+            h = s[..., 3 * hd:] * torch.tanh(c)
+            outs.append(h)
+        return torch.stack(outs, dim=2), (h, c)
+
+    gen = torch.Generator().manual_seed(0)
+    g_, t, n, hd = 3, 6, 4, 5
+
+    def randn(*shape):
+        return torch.randn(*shape, generator=gen, dtype=torch.float64)
+
+    inputs = [x.requires_grad_() for x in (randn(g_, t, n, 4 * hd), 0.5 * randn(g_, hd, 4 * hd), randn(g_, n, hd),
+                                           randn(g_, n, hd))]
+    weights = [randn(g_, n, t, hd), randn(g_, n, hd), randn(g_, n, hd)]
+    got = []
+    for f in (plain, lstm_recurrence):
+        out, (h, c) = f(*inputs)
+        loss = (out * weights[0]).sum() + (h * weights[1]).sum() + (c * weights[2]).sum()
+        got.append([out.detach(), h.detach(), c.detach(), *torch.autograd.grad(loss, inputs)])
+    for a, b in zip(*got, strict=True):
+        assert torch.allclose(a, b, atol=1e-12, rtol=1e-10)
+    assert torch.autograd.gradcheck(lambda *x: lstm_recurrence(*x)[0], inputs)
+    with torch.no_grad():  # without gradients: the same outputs, nothing kept for a backward pass
+        out, (h, c) = lstm_recurrence(*inputs)
+    assert torch.allclose(out, got[0][0], atol=1e-12) and torch.allclose(c, got[0][2], atol=1e-12)

@@ -38,7 +38,7 @@ from recorder.agents import PlannerAgent
 from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch_checkpoint, save_bank,
                     write_model_files)
 from ..learned import DrqnAgent
-from ..models import DRQN, flush_denormal
+from ..models import DRQN, flush_denormal, take_members
 from ..shared import build_bank_models, is_shared, serving
 from . import episodes as E
 from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
@@ -104,6 +104,8 @@ class _Run:
         self.t_start = self.last_ckpt = time.perf_counter()
         self.lock, self.stop = threading.Lock(), threading.Event()  # for a fit beside the others (see run)
         self.beside = None  # that fit's future while it runs
+        self.pool: ThreadPoolExecutor | None = None  # with two torch threads: the threads beside the main one
+        self.split: _Split | None = None  # a fit split in θ halves while it runs (see fit)
 
     def _members(self, rows: np.ndarray | None) -> np.ndarray:
         """The θ of this run at positions ``rows`` (None: all of them)."""
@@ -173,6 +175,8 @@ class _Run:
             self._save_checkpoint()
 
     def _save_checkpoint(self) -> None:
+        if self.split is not None:
+            self.split.join()
         tmp = self.out / (CHECKPOINT_FILE + ".tmp")
         torch.save({"format": CHECKPOINT_FORMAT, "scenario_sha256": self.scenario.sha256, "config": self.resolved,
                     "done": dict(self.done),
@@ -196,7 +200,8 @@ class _Run:
     def run(self, resume: bool) -> Path:
         """Every phase. The blind predictor's data and fit do not depend on the DRQN, so with two torch
         threads (a 2-core machine's) it is fitted on a thread of its own beside phases 1-2 (each on one thread; torch
-        releases the GIL inside its ops): the bank is the same as one thread's, bit for bit."""
+        releases the GIL inside its ops), and per-θ predictors are fitted in two θ halves, one per thread (see
+        :meth:`fit`): the bank is the same as one thread's, bit for bit."""
         self.out.mkdir(parents=True, exist_ok=True)
         if resume:
             self._load()
@@ -206,7 +211,7 @@ class _Run:
         blind_data.fill(self.scenario, make_agent(blind_cfg.agent, self.scenario, self.eta, **options), E.BLIND,
                         self.config.seed, self.members)
         threads = torch.get_num_threads()
-        pool = ThreadPoolExecutor(1) if threads == 2 else None  # more threads: each phase uses them all
+        self.pool = pool = ThreadPoolExecutor(2) if threads == 2 else None  # more threads: each phase uses them all
         try:
             if pool is not None:
                 torch.set_num_threads(1)
@@ -226,6 +231,7 @@ class _Run:
             if pool is not None:
                 self.stop.set()  # an interrupted run: the fit beside ends after its step
                 pool.shutdown()
+                self.pool = None
                 torch.set_num_threads(threads)
         per_theta = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed,
                              members=self.members, per_theta_only=True)
@@ -388,16 +394,22 @@ class _Run:
     def fit(self, phase: str, data: EpisodeStore, key: int, position: int = 0) -> None:
         """Phases 2 and 3: fit the predictor ``phase`` on ``data`` (draw key ``key``). Each step holds the
         run's lock, which a checkpoint takes too, so a fit may run on a thread beside the others; only the
-        main thread (``position`` 0) writes checkpoints."""
+        main thread (``position`` 0) writes checkpoints. With two torch threads the main thread's fit of
+        per-θ members steps its two θ halves at once, one on a thread beside (:class:`_Split`): members
+        are independent and the draws per θ, so the members are those of one stream, bit for bit."""
         fit = self.fits[phase]
+        self.split = split = self._split(fit) if position == 0 and self.done[phase] < fit.steps else None
         with flush_denormal(), self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
             for step in range(self.done[phase], fit.steps):
                 if self.stop.is_set():
                     return
                 rows = self.rows(fit.model, self.config.predictor.theta_batch, (key,), step)
                 with self.lock:
-                    with serving((fit.model,), rows):
-                        losses = fit.step(data, step, self.draws(key, step, rows=rows), rows)
+                    if split is not None:
+                        losses = split.step(self.pool, data, step, lambda part: self.draws(key, step, rows=part))
+                    else:
+                        with serving((fit.model,), rows):
+                            losses = fit.step(data, step, self.draws(key, step, rows=rows), rows)
                     self.log(phase, step=step, **{k: self._per_theta(v, rows) for k, v in losses.items()})
                     self.done[phase] = step + 1
                 bar.update(1)
@@ -405,7 +417,61 @@ class _Run:
                                 end=f"{losses['predictor_end_bce'].mean():.3f}")
                 if position == 0:
                     self.checkpoint()
+        if split is not None:
+            with self.lock:
+                split.join()
+                self.split = None
         fit.model.eval().requires_grad_(False)
+
+    def _split(self, fit: PredictorFit) -> _Split | None:
+        """The fit in two θ halves when a thread beside is free for one and its members would come out
+        bit for bit (see :func:`.groups.check_groupable`); else None."""
+        from .groups import LSTM_ALIGN, theta_groups
+
+        if self.pool is None or is_shared(fit.model) or fit.model.lstm.hidden % LSTM_ALIGN or len(self.members) < 4:
+            return None
+        return _Split(fit, [np.asarray(g) for g in theta_groups(len(self.members), 2)])
+
+
+class _Split:
+    """A fit of per-θ members in θ parts (positions ``parts``, consecutive), each a fit of its own
+    members (:func:`~inference.models.take_members`) with its share of the optimiser's state, stepped on
+    its own thread; :meth:`join` writes the parts' weights and optimiser state back into the whole fit."""
+
+    def __init__(self, fit: PredictorFit, parts: list[np.ndarray]):
+        self.fit, self.parts, self.fits = fit, parts, []
+        for part in parts:
+            index = torch.as_tensor(part)
+            sub = PredictorFit(take_members(fit.model, index).requires_grad_(True), fit.config, fit.steps, fit.cells_rc)
+            for whole, p in zip(fit.model.parameters(), sub.model.parameters(), strict=True):
+                if whole in fit.opt.state:  # a resumed fit: the part's share of Adam's moments
+                    sub.opt.state[p] = {k: v.clone() if k == "step" else v[index].clone()
+                                        for k, v in fit.opt.state[whole].items()}
+            self.fits.append(sub)
+
+    def step(self, pool: ThreadPoolExecutor, data: EpisodeStore, step: int, draws) -> dict[str, np.ndarray]:
+        """One step of every part (the first on this thread); the losses per θ by name."""
+        def run(j: int) -> dict[str, np.ndarray]:
+            with flush_denormal():  # the flag is per thread
+                return self.fits[j].step(data, step, draws(self.parts[j]), self.parts[j])
+
+        beside = [pool.submit(run, j) for j in range(1, len(self.parts))]
+        losses = [run(0)] + [f.result() for f in beside]
+        return {k: np.concatenate([part[k] for part in losses]) for k in losses[0]}
+
+    def join(self) -> None:
+        with torch.no_grad():
+            for part, sub in zip(self.parts, self.fits, strict=True):
+                index = torch.as_tensor(part)
+                for whole, p in zip(self.fit.model.parameters(), sub.model.parameters(), strict=True):
+                    whole[index] = p
+                    if p in sub.opt.state:
+                        state = self.fit.opt.state[whole]
+                        for k, v in sub.opt.state[p].items():
+                            if k == "step":
+                                state[k] = v.clone()
+                            else:
+                                state.setdefault(k, torch.zeros_like(whole))[index] = v
 
 
 def _shared_score(ratio: torch.Tensor, bar: float) -> tuple[int, float]:
