@@ -246,21 +246,29 @@ def trail_strips(xy: np.ndarray):
 
 
 _TENSOR_PARTS: dict[tuple[int, int], tuple] = {}  # (n, width) -> the parts of n tensors of shape [width] but the values
+_TENSOR_TYPE: list = []  # [(TensorData struct type, its buffer union, the union's F64 child)], read once
+
+
+def _tensor_type() -> tuple:
+    if not _TENSOR_TYPE:
+        proto = _arrow_type("tensor")
+        union = proto.field("buffer").type
+        names = [union.field(i).name for i in range(union.num_fields)]
+        _TENSOR_TYPE.append((proto, union, names.index("F64")))
+    return _TENSOR_TYPE[0]
 
 
 def bar_chart_tensors(values: np.ndarray):
     """``BarChart`` values [N, W] as N arrow ``TensorData`` values (value k the bars of step k).
 
-    rerun's Python SDK builds tensors one at a time; the arrow array of N float64 tensors of shape [W]
-    is written here directly, in the layout of ``rr.components.TensorData``."""
+    rerun's Python SDK builds tensors one at a time (≈ 0.13 ms each); the arrow array of N float64
+    tensors of shape [W] is written here directly, in the layout of ``rr.components.TensorData``, from
+    parts built once per (N, W) (≈ 10 µs for one tensor)."""
     import pyarrow as pa
 
     values = np.ascontiguousarray(values, dtype=np.float64)
     n, width = values.shape
-    proto = _arrow_type("tensor")
-    union = proto.field("buffer").type
-    names = [union.field(i).name for i in range(union.num_fields)]
-    f64 = names.index("F64")
+    proto, union, f64 = _tensor_type()
     if (n, width) not in _TENSOR_PARTS:
         if len(_TENSOR_PARTS) >= 4096:
             _TENSOR_PARTS.clear()
@@ -270,12 +278,13 @@ def bar_chart_tensors(values: np.ndarray):
             pa.array(np.full(n, union.type_codes[f64], dtype=np.int8)), pa.array(np.arange(n, dtype=np.int32)),
             pa.ListArray.from_arrays(pa.array(np.arange(n + 1, dtype=np.int32)), pa.array(np.full(n, width, dtype=np.uint64)),
                                      type=proto.field("shape").type),
-            pa.nulls(n, type=proto.field("names").type))
-    empty, offsets, codes, rows, shape, no_names = _TENSOR_PARTS[n, width]
+            pa.nulls(n, type=proto.field("names").type), union.field(f64).type)
+    empty, offsets, codes, rows, shape, no_names, f64_type = _TENSOR_PARTS[n, width]
     children = list(empty)
-    children[f64] = pa.ListArray.from_arrays(offsets, pa.array(values.ravel()), type=union.field(f64).type)
-    buffer = pa.UnionArray.from_dense(codes, rows, children, names, list(union.type_codes)).view(union)
-    return pa.StructArray.from_arrays([shape, no_names, buffer], fields=[proto.field(i) for i in range(proto.num_fields)])
+    children[f64] = pa.ListArray.from_arrays(offsets, pa.array(values.ravel()), type=f64_type)
+    # from buffers: UnionArray.from_dense plus a view to rerun's union type cost 3x more
+    buffer = pa.Array.from_buffers(union, n, [None, codes.buffers()[1], rows.buffers()[1]], children=children)
+    return pa.Array.from_buffers(proto, n, [None], children=[shape, no_names, buffer])
 
 
 def _image_buffers(pixels: np.ndarray):
