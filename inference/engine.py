@@ -340,10 +340,29 @@ class OnlineFilter:
         return self.posterior()
 
     def posterior(self) -> StepPosterior:
-        post = np.exp(self._belief.log_posterior()[0])
+        post = np.exp(_log_normalise_row(self._belief.cum[0]))
         theta_act = self._belief.action_probs()[0]
-        return StepPosterior(self.k, post, post @ self.cells.onehot, int(post.argmax()), float(entropy(post)),
+        return StepPosterior(self.k, post, post @ self.cells.onehot, int(post.argmax()), _entropy_row(post),
                              post @ theta_act, self.cells)
+
+
+def _log_normalise_row(logp: np.ndarray) -> np.ndarray:
+    """:func:`log_normalise` of one row [Θ], the same operations in the same order (the same bits)
+    without the per-call error-state context unless every entry is -inf (≈ 3 µs of a live update)."""
+    m = logp.max()
+    m = m if np.isfinite(m) else 0.0
+    total = np.exp(logp - m).sum()
+    if total > 0:
+        return logp - (m + np.log(total))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return logp - (m + np.log(total))
+
+
+def _entropy_row(p: np.ndarray) -> float:
+    """:func:`entropy` of one row [Θ] (the same bits): p·log p summed, 0 where p = 0."""
+    logp = np.zeros_like(p)
+    np.log(p, out=logp, where=p > 0)
+    return float(-(p * logp).sum())
 
 
 @dataclass(frozen=True)
