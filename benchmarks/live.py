@@ -2,7 +2,9 @@
 step to rerun (maze point, cell boxes, posterior and next-action bar charts, marginals, entropy).
 
 Replays seeded planner episodes of the scenario step by step, as a keyboard session would feed them,
-into an .rrd file sink, and prints the median and p95 per step for each method asked for.
+into an .rrd file sink, and prints the median and p95 per step for each method asked for, with the
+engine alone and the logging alone (the issue's target: update + log ≤ 1 ms median) and the load
+average the figures were taken at (other processes on the machine slow both).
 
     .venv/bin/python benchmarks/live.py [--scenario rescue] [--methods exact,learned] [--episodes 8]
 """
@@ -10,6 +12,7 @@ into an .rrd file sink, and prints the median and p95 per step for each method a
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -36,7 +39,7 @@ def main() -> None:
     roll = simulate(scenario, make_agent("planner", scenario), thetas, seed=args.seed)
     cells_rc = scenario.world.cells_rc
     print(f"scenario {scenario.name}: {scenario.n_theta} configurations, {args.episodes} planner episodes, "
-          f"{int(roll.length.sum() + len(thetas))} steps")
+          f"{int(roll.length.sum() + len(thetas))} steps; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     for name in args.methods.split(","):
         try:
             method = make_method(name, scenario, eta=scenario.eta)
@@ -64,8 +67,9 @@ def main() -> None:
             rec.flush()
         ms, eng = np.array(total_s) * 1e3, np.array(engine_s) * 1e3
         print(f"{name:>8}: update+log median {np.median(ms):.2f} ms, p95 {np.percentile(ms, 95):.2f} ms, "
-              f"max {ms.max():.2f} ms, {(ms > 50).sum()} over 50 ms (engine alone: median {np.median(eng):.2f} ms, p95 {np.percentile(eng, 95):.2f} ms) "
-              f"over {len(ms)} steps; budget 50 ms")
+              f"max {ms.max():.2f} ms, {(ms > 50).sum()} over 50 ms (engine alone: median {np.median(eng):.2f} ms, p95 {np.percentile(eng, 95):.2f} ms; "
+              f"logging alone: median {np.median(ms - eng):.2f} ms) over {len(ms)} steps; target 1 ms median, budget 50 ms; "
+              f"load average now {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
