@@ -6,7 +6,10 @@ into an .rrd file sink, and prints the median and p95 per step for each method a
 engine alone and the logging alone (the issue's target: update + log ≤ 1 ms median) and the load
 average the figures were taken at (other processes on the machine slow both).
 
-    .venv/bin/python benchmarks/live.py [--scenario rescue] [--methods exact,learned] [--episodes 8]
+    .venv/bin/python benchmarks/live.py [--scenario rescue] [--methods exact,learned] [--episodes 8] [--pause 0]
+
+``--pause S`` waits S seconds before each step, as a player does: the step then starts with cold
+caches (other work ran meanwhile), which a back-to-back replay does not show.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ def main() -> None:
     parser.add_argument("--methods", default="exact", help="comma-separated posterior methods")
     parser.add_argument("--episodes", type=int, default=8, help="planner episodes (one per θ, cycling)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pause", type=float, default=0.0, help="seconds to wait before each step (a player's pace)")
     args = parser.parse_args()
 
     from analysis.live import LiveView
@@ -56,6 +60,8 @@ def main() -> None:
                 for k in range(int(roll.length[i]) + 1):
                     rc = tuple(int(v) for v in cells_rc[roll.z[i, k]])
                     action = None if k == 0 else int(roll.actions[i, k - 1])
+                    if args.pause > 0:
+                        time.sleep(args.pause)
                     t0 = time.perf_counter()
                     post = filt.update(rc)
                     t1 = time.perf_counter()

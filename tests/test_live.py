@@ -144,3 +144,15 @@ def test_live_view_logs_what_the_archetypes_logged(case, rescue, tiny, tmp_path)
     assert len(reference["/recordings/ep0/posterior"]["BarChart:values"]) == steps + 1  # every step and the end
     assert len(reference["/recordings/ep0/maze/cells"]["Boxes2D:labels"]) == steps
     assert ("/recordings/ep0/p_true" in reference) == (theta_true is not None)
+
+
+def test_live_benchmark_runs(tmp_path):
+    """benchmarks/live.py replays a planner episode through engine and logging and prints the medians."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(repo / "benchmarks" / "live.py"), "--methods", "exact", "--episodes", "1",
+                          "--pause", "0.001"], capture_output=True, text=True, timeout=300, cwd=repo, check=True).stdout
+    assert "exact: update+log median" in out and "engine alone: median" in out and "logging alone: median" in out
