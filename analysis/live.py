@@ -20,6 +20,9 @@ from .timeline import (OBSERVED_COLOR, OPTION_COLORS, STEP_TIMELINE, TRUE_COLOR,
                        entity, log_maze, marginal_columns, marginal_styles)
 
 
+_POINTS: dict[tuple[int, int], object] = {}  # (row, col) -> its Position2D array at the cell centre, built once
+
+
 class LiveView:
     """Logs one episode of a live session: :meth:`begin` once, :meth:`log_step` after every
     observation with the engine's :class:`~inference.StepPosterior`, :meth:`end` when it ends.
@@ -47,7 +50,6 @@ class LiveView:
         self._shown = np.asarray(marginal_columns(scenario), dtype=np.intp)  # the marginal columns drawn as lines
         self._last_prediction: np.ndarray | None = None
         self._cells = _CellLayout.of(scenario)
-        self._points: dict[tuple[int, int], object] = {}  # (row, col) -> its Position2D array, built once
         self._desc = {"positions": rr.Points2D.descriptor_positions(), "colors": rr.Boxes2D.descriptor_colors(),
                       "labels": rr.Boxes2D.descriptor_labels(), "bars": rr.BarChart.descriptor_values(),
                       "scalars": rr.Scalars.descriptor_scalars(), "text": rr.TextLog.descriptor_text()}
@@ -81,9 +83,9 @@ class LiveView:
         pa, d, log = self._pa, self._desc, self._log
         _set_step(int(k), self._native)
         r, c = observation_rc
-        point = self._points.get((r, c))
+        point = _POINTS.get((r, c))
         if point is None:
-            point = self._points.setdefault((r, c), _points(np.array([[r, c]])))
+            point = _POINTS.setdefault((r, c), _points(np.array([[r, c]])))
         log("maze/observed", {d["positions"]: point})
         colors, labels = self._cells.boxes(posterior.marginals)
         log("maze/cells", {d["colors"]: pa.array(colors), d["labels"]: pa.array(labels, pa.string())})
