@@ -121,7 +121,8 @@ def _set_step(k: int, native) -> None:
     rerun_bindings.set_time_sequence(STEP_TIMELINE, k, recording=native)
 
 
-def _log_arrow(path: str, components: dict, native) -> None:
+def _log_arrow(path: str, components: dict, native) -> None:  # rerun's internal binding: a new rerun (the pin
+    # is <0.42) needs tests/test_live.py, which compares this view's .rrd with the archetypes' step by step
     """``rec.log`` of ready arrow arrays (descriptor -> array of one step's instances) to the native
     recording ``native``, without its per-call Python layers: the binding ``rr.log`` ends in. Unlike
     ``rec.log`` (outside strict mode), an error raises."""

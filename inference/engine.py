@@ -359,10 +359,11 @@ def _log_normalise_row(logp: np.ndarray) -> np.ndarray:
 
 
 def _entropy_row(p: np.ndarray) -> float:
-    """:func:`entropy` of one row [Θ] (the same bits): p·log p summed, 0 where p = 0."""
+    """:func:`entropy` of one row [Θ] (the same bits): p·log p summed, 0 where p = 0 (and where p is
+    NaN, as there)."""
     logp = np.zeros_like(p)
     np.log(p, out=logp, where=p > 0)
-    return float(-(p * logp).sum())
+    return float(-np.where(p > 0, p * logp, 0.0).sum())
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.autograd.function import once_differentiable
 
 N_ACTIONS = 4
 NO_ACTION = N_ACTIONS  # the action slot of z_0's prediction (no action led to it)
@@ -82,6 +83,7 @@ class _LSTMRecurrence(torch.autograd.Function):
         return hs, c
 
     @staticmethod
+    @once_differentiable
     def backward(ctx, d_hs, d_c):
         w_h, h0, c0, hs, acts, cs, tcs = ctx.saved_tensors
         g_, t, n, hd = hs.shape
@@ -119,7 +121,8 @@ def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: t
                     ) -> tuple[torch.Tensor, LSTMState]:
     """An LSTM's recurrence for G independent weight sets at once: gate inputs ``gx`` [G, T, N, 4H]
     (the input's and the bias's share, for the whole sequence), recurrent weights ``w_h``
-    [G, H, 4H], initial state ``h0``, ``c0`` [G, N, H]. Returns (outputs h_1..h_T [G, N, T, H], (h_T, c_T)).
+    [G, H, 4H], initial state ``h0``, ``c0`` [G, N, H]. Returns (outputs h_1..h_T [G, N, T, H], (h_T, c_T));
+    the outputs are a transposed view and h_T a view of them: change none of them in place.
     Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`. With gradients, a hand-written backward
     pass (:class:`_LSTMRecurrence`); without, the same loop with nothing kept for it."""
     gx = gx.contiguous()

@@ -73,8 +73,8 @@ def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thet
     labels = torch.as_tensor(thetas, dtype=torch.long)
     losses = []
     threads = torch.get_num_threads()
-    try:  # one thread: its steps are too small to share (passive OpenMP threads sleep between them)
-        torch.set_num_threads(1)
+    try:  # of two threads, one: its steps are too small to share (passive OpenMP threads sleep between them)
+        torch.set_num_threads(1 if threads <= 2 else threads)
         with flush_denormal():  # saturated LSTM gates make denormals, and slow matmuls
             for _ in range(config.epochs):
                 losses.append(_epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta))

@@ -455,9 +455,10 @@ def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
 
     try:
         _Run.fit, _Split.step = recording_fit, recording_step
-        for torch_threads in (1, 2):
+        for torch_threads in (1, 2):  # the 2-thread run joins its halves only at the end (no checkpoint between)
             torch.set_num_threads(torch_threads)
-            train(tiny, tmp_path / str(torch_threads), config, progress=False)
+            train(tiny, tmp_path / str(torch_threads),
+                  config if torch_threads == 1 else config.replace(schedule={"checkpoint_every_s": 1e9}), progress=False)
             assert torch.get_num_threads() == torch_threads
     finally:
         _Run.fit, _Split.step = fit, split_step
@@ -477,9 +478,11 @@ def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
         _Run.checkpoint = stop_in_the_predictor_phase
         with pytest.raises(KeyboardInterrupt):
             train(tiny, tmp_path / "resumed", config, progress=False)
-        _Run.checkpoint = checkpoint
+        _Run.checkpoint, _Split.step, halves = checkpoint, recording_step, []
         train(tiny, tmp_path / "resumed", config, resume=True, progress=False)
+        assert halves == [[[0, 1, 2], [3, 4, 5]]] * 3  # steps 3-5, split again
     finally:
+        _Split.step = split_step
         _Run.checkpoint = checkpoint
         torch.set_num_threads(threads)
     one, two, resumed = (load_bank(tmp_path / str(n), tiny) for n in (1, 2, "resumed"))
@@ -487,8 +490,10 @@ def test_two_threads_train_the_bank_of_one(tiny, tmp_path):
         for a, b in ((one.drqn, other.drqn), (one.predictor, other.predictor), (one.blind, other.blind)):
             sa, sb = a.state_dict(), b.state_dict()
             assert all(torch.equal(sa[k], sb[k]) for k in sa)
-    curves = [pl.read_parquet(tmp_path / str(n) / "curves.parquet").sort("phase", "step", "theta") for n in (1, 2)]
-    assert curves[0].equals(curves[1]) and curves[0].filter(pl.col("phase") == "blind").height == 40 * tiny.n_theta
+    curves = [pl.read_parquet(tmp_path / str(n) / "curves.parquet").sort("phase", "step", "theta")
+              for n in (1, 2, "resumed")]
+    assert curves[0].equals(curves[1]) and curves[0].equals(curves[2])
+    assert curves[0].filter(pl.col("phase") == "blind").height == 40 * tiny.n_theta
 
 
 def test_lstm_recurrence_matches_autograd_of_the_plain_loop():

@@ -398,28 +398,34 @@ class _Run:
         per-θ members steps its two θ halves at once, one on a thread beside (:class:`_Split`): members
         are independent and the draws per θ, so the members are those of one stream, bit for bit."""
         fit = self.fits[phase]
-        self.split = split = self._split(fit) if position == 0 and self.done[phase] < fit.steps else None
-        with flush_denormal(), self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
-            for step in range(self.done[phase], fit.steps):
-                if self.stop.is_set():
-                    return
-                rows = self.rows(fit.model, self.config.predictor.theta_batch, (key,), step)
+        split = self._split(fit) if position == 0 and self.done[phase] < fit.steps else None
+        if position == 0:
+            self.split = split  # joined into the whole fit by every checkpoint
+        try:
+            with flush_denormal(), self._bar(fit.steps, self.done[phase], phase, "step", position) as bar:
+                for step in range(self.done[phase], fit.steps):
+                    if self.stop.is_set():
+                        return
+                    rows = self.rows(fit.model, self.config.predictor.theta_batch, (key,), step)
+                    with self.lock:
+                        if split is not None:
+                            losses = split.step(self.pool, data, step, lambda part: self.draws(key, step, rows=part))
+                        else:
+                            with serving((fit.model,), rows):
+                                losses = fit.step(data, step, self.draws(key, step, rows=rows), rows)
+                        self.log(phase, step=step, **{k: self._per_theta(v, rows) for k, v in losses.items()})
+                        self.done[phase] = step + 1
+                    bar.update(1)
+                    bar.set_postfix(ce=f"{losses['predictor_ce'].mean():.3f}",
+                                    mse=f"{losses['predictor_mse'].mean():.3f}",
+                                    end=f"{losses['predictor_end_bce'].mean():.3f}")
+                    if position == 0:
+                        self.checkpoint()
+            if split is not None:
                 with self.lock:
-                    if split is not None:
-                        losses = split.step(self.pool, data, step, lambda part: self.draws(key, step, rows=part))
-                    else:
-                        with serving((fit.model,), rows):
-                            losses = fit.step(data, step, self.draws(key, step, rows=rows), rows)
-                    self.log(phase, step=step, **{k: self._per_theta(v, rows) for k, v in losses.items()})
-                    self.done[phase] = step + 1
-                bar.update(1)
-                bar.set_postfix(ce=f"{losses['predictor_ce'].mean():.3f}", mse=f"{losses['predictor_mse'].mean():.3f}",
-                                end=f"{losses['predictor_end_bce'].mean():.3f}")
-                if position == 0:
-                    self.checkpoint()
-        if split is not None:
-            with self.lock:
-                split.join()
+                    split.join()
+        finally:
+            if position == 0:
                 self.split = None
         fit.model.eval().requires_grad_(False)
 
@@ -456,10 +462,16 @@ class _Split:
                 return self.fits[j].step(data, step, draws(self.parts[j]), self.parts[j])
 
         beside = [pool.submit(run, j) for j in range(1, len(self.parts))]
-        losses = [run(0)] + [f.result() for f in beside]
+        try:
+            first = run(0)
+        finally:  # an error or an interruption here: the parts beside end their step before anything goes on
+            wait(beside)
+        losses = [first] + [f.result() for f in beside]
         return {k: np.concatenate([part[k] for part in losses]) for k in losses[0]}
 
     def join(self) -> None:
+        for whole, part in zip(self.fit.opt.param_groups, self.fits[0].opt.param_groups, strict=True):
+            whole["lr"] = part["lr"]  # the schedule's rate of the last step, as the whole fit would hold it
         with torch.no_grad():
             for part, sub in zip(self.parts, self.fits, strict=True):
                 index = torch.as_tensor(part)
