@@ -41,6 +41,22 @@ from .models import DRQN, N_ACTIONS, LSTMState, Predictor
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
 
+THETA_LAYERS = {"drqn": ("fc", "q"), "predictor": ("fc", "categorical", "mean", "end_fc", "end")}
+"""the layers of each shared network whose weights θ may enter (``theta_weights``; the LSTM's gates and
+every other layer take θ in their bias only)"""
+
+
+def theta_layers(network: str, spec: str | list | tuple) -> tuple[str, ...]:
+    """The layers of a shared ``network`` (drqn or predictor) named by ``spec`` (a +-joined string such as
+    ``categorical+end``, or a list; "" or [] none) whose weights are θ-conditioned, in the network's order;
+    a ValueError for a name it does not have."""
+    names = [x for x in spec.split("+") if x] if isinstance(spec, str) else list(spec)
+    known = THETA_LAYERS[network]
+    for name in names:
+        if not isinstance(name, str) or name not in known:
+            raise ValueError(f"{network} theta_weights: {name!r} is not one of {', '.join(known)}")
+    return tuple(x for x in known if x in names)
+
 
 def theta_features(scenario: Scenario) -> torch.Tensor:
     """c_θ of every configuration [Θ, C]: for each uncertain cell (ascending label), the one-hot of its
@@ -101,28 +117,46 @@ class SharedLSTM(nn.Module):
 
 
 class SharedLinear(nn.Module):
-    """One affine map for every θ, c_θ U added to the bias: x [Θ, ..., in] -> [Θ, ..., out]."""
+    """One affine map for every θ, c_θ U added to the bias: x [Θ, ..., in] -> [Θ, ..., out].
 
-    def __init__(self, n_features: int, n_in: int, n_out: int, generator: torch.Generator):
+    With ``theta_weights`` θ enters the weight too, multiplicatively: W_θ = W + Σ_f c_θf W_f (one
+    [in, out] matrix per cell option f, initially zero, so the layer starts as the additive one), and
+    x W_θ holds the products x_i c_θf that an additive bias cannot form (where the robot is and what it
+    does, times which cells θ opens). W_θ of the served θ rows is formed once per call (one matmul)."""
+
+    def __init__(self, n_features: int, n_in: int, n_out: int, generator: torch.Generator,
+                 theta_weights: bool = False):
         super().__init__()
         bound = 1.0 / math.sqrt(n_in)
         self.weight = _uniform(generator, (n_in, n_out), bound)
         self.w_c = _uniform(generator, (n_features, n_out), bound)
         self.bias = _uniform(generator, (1, n_out), bound)
+        self.w_f = nn.Parameter(torch.zeros(n_features, n_in, n_out)) if theta_weights else None
 
     def theta_bias(self, features: torch.Tensor) -> torch.Tensor:
         """b + c_θ U of every θ, [Θ, out]."""
         return torch.addmm(self.bias, features, self.w_c)
 
+    def theta_weight(self, features: torch.Tensor) -> torch.Tensor:
+        """W_θ = W + Σ_f c_θf W_f of every θ, [Θ, in, out] (W for every θ without ``theta_weights``)."""
+        n = features.shape[0]
+        if self.w_f is None:
+            return self.weight.expand(n, -1, -1)
+        return torch.addmm(self.weight.reshape(1, -1), features, self.w_f.reshape(self.w_f.shape[0], -1)) \
+            .reshape(n, *self.weight.shape)
+
     def forward(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         shape = x.shape
-        bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
-        return (x @ self.weight) + bias
+        if self.w_f is None:
+            bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
+            return (x @ self.weight) + bias
+        flat = x.reshape(shape[0], -1, shape[-1])  # [Θ, N, in]
+        out = torch.baddbmm(self.theta_bias(features)[:, None], flat, self.theta_weight(features))
+        return out.reshape(*shape[:-1], -1)
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state dict of the equivalent :class:`~inference.models.EnsembleLinear` of Θ members."""
-        n = features.shape[0]
-        return {"weight": self.weight.detach().expand(n, -1, -1).clone(),
+        return {"weight": self.theta_weight(features).detach().clone(),
                 "bias": self.theta_bias(features).detach()[:, None].clone()}
 
 
@@ -163,14 +197,16 @@ class SharedDRQN(_Conditioned):
 
     shared = True
 
-    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
+                 theta_weights: str | tuple[str, ...] = ()):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed)
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
+        self.theta_weights = tw = theta_layers("drqn", theta_weights)
         self.lstm = SharedLSTM(c, n_cells, hidden, g)
-        self.fc = SharedLinear(c, hidden, head_hidden, g)
-        self.q = SharedLinear(c, head_hidden, N_ACTIONS, g)
+        self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
+        self.q = SharedLinear(c, head_hidden, N_ACTIONS, g, "q" in tw)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state)."""
@@ -191,18 +227,20 @@ class SharedPredictor(_Conditioned):
 
     shared = True
 
-    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
+                 theta_weights: str | tuple[str, ...] = ()):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed + 1)
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
+        self.theta_weights = tw = theta_layers("predictor", theta_weights)
         self.lstm = SharedLSTM(c, n_cells, hidden, g)
-        self.fc = SharedLinear(c, hidden, head_hidden, g)
+        self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
         self.action_embedding = _uniform(g, (N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
-        self.categorical = SharedLinear(c, head_hidden, n_cells, g)
-        self.mean = SharedLinear(c, head_hidden, 2, g)
-        self.end_fc = SharedLinear(c, hidden, head_hidden, g)
-        self.end = SharedLinear(c, head_hidden, 1, g)
+        self.categorical = SharedLinear(c, head_hidden, n_cells, g, "categorical" in tw)
+        self.mean = SharedLinear(c, head_hidden, 2, g, "mean" in tw)
+        self.end_fc = SharedLinear(c, hidden, head_hidden, g, "end_fc" in tw)
+        self.end = SharedLinear(c, head_hidden, 1, g, "end" in tw)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
@@ -246,12 +284,20 @@ def model_kinds(architecture: dict) -> tuple[str, str]:
     return architecture.get("drqn_model", "members"), architecture.get("predictor_model", "members")
 
 
-def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str) -> dict:
-    """The architecture fields a bank with a shared network adds (none for per-θ members only)."""
+def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str,
+                        drqn_theta_weights: str = "", predictor_theta_weights: str = "") -> dict:
+    """The architecture fields a bank with a shared network adds (none for per-θ members only); a shared
+    network with θ-conditioned weights adds ``drqn_theta_weights`` / ``predictor_theta_weights``, the
+    list of those layers (absent: none, θ in the biases only, as every bank written before)."""
     if (drqn_model, predictor_model) == ("members", "members"):
         return {}
-    return {"drqn_model": drqn_model, "predictor_model": predictor_model,
-            "theta_features": int(sum(scenario.radices))}
+    out = {"drqn_model": drqn_model, "predictor_model": predictor_model, "theta_features": int(sum(scenario.radices))}
+    for network, model, spec in (("drqn", drqn_model, drqn_theta_weights),
+                                 ("predictor", predictor_model, predictor_theta_weights)):
+        layers = theta_layers(network, spec)
+        if layers and model == "shared":
+            out[f"{network}_theta_weights"] = list(layers)
+    return out
 
 
 def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, error: type[Exception]) -> None:
@@ -261,6 +307,18 @@ def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, 
         if key in architecture and architecture[key] not in MODELS:
             raise error(f"{meta_path}: field 'architecture.{key}' is {architecture[key]!r}, expected one of "
                         f"{', '.join(MODELS)}")
+    for network, kind in zip(("drqn", "predictor"), model_kinds(architecture), strict=True):
+        key = f"{network}_theta_weights"
+        if key in architecture:
+            value = architecture[key]
+            try:
+                ok = kind == "shared" and isinstance(value, list) and bool(value) \
+                    and list(theta_layers(network, value)) == value
+            except ValueError:
+                ok = False
+            if not ok:
+                raise error(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected a non-empty list of distinct layers "
+                            f"of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
     if "shared" in model_kinds(architecture):
         expected = int(sum(scenario.radices))
         value = architecture.get("theta_features")
@@ -281,10 +339,14 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
     if "shared" in (drqn_kind, predictor_kind):
         features = theta_features(scenario)
         if drqn_kind == "shared":
-            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed)
+            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
+                              theta_weights=a.get("drqn_theta_weights", ()))
         if predictor_kind == "shared":
-            predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed)
-            blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2)
+            tw = a.get("predictor_theta_weights", ())
+            predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed,
+                                        theta_weights=tw)
+            blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2,
+                                    theta_weights=tw)
     return drqn, predictor, blind
 
 

@@ -16,7 +16,7 @@ from recorder import Scenario
 
 from ..bank import LIKELIHOODS
 from ..models import DRQN_HIDDEN, HEAD_HIDDEN, PREDICTOR_HIDDEN
-from ..shared import MODELS, shared_architecture
+from ..shared import MODELS, shared_architecture, theta_layers
 from .explore import exploration_parts
 
 BLIND_AGENTS = ("explorer", "random", "planner")
@@ -35,6 +35,9 @@ class DRQNConfig:
     (one DRQN per θ, an ensemble; needed to train θ groups apart)"""
     shared_hidden: int = SHARED_DRQN_HIDDEN
     """LSTM width of the shared DRQN (``model`` shared; it serves every θ, so it is wider)"""
+    theta_weights: str = ""
+    """layers of a shared DRQN whose weights θ enters (W_θ = W + Σ_f c_θf W_f, :mod:`inference.shared`),
+    +-joined among fc and q; "" none (θ in the biases only)"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -128,6 +131,9 @@ class PredictorConfig:
     """most configurations for which ``auto`` trains per-θ predictors (their cost grows with Θ)"""
     shared_hidden: int = SHARED_PREDICTOR_HIDDEN
     """LSTM width of the shared predictors (``model`` shared)"""
+    theta_weights: str = ""
+    """layers of shared predictors whose weights θ enters (as ``drqn.theta_weights``), +-joined among fc,
+    categorical, mean, end_fc and end; "" none (θ in the biases only)"""
     theta_batch: int = 32
     """shared predictors' configurations per gradient step (as ``drqn.theta_batch``); their datasets then
     hold ``episodes · theta_batch / Θ`` episodes per θ, at least ``min_episodes``, so the data and its cost
@@ -217,6 +223,7 @@ class TrainConfig:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
         for group in ("drqn", "predictor"):
+            theta_layers(group, getattr(self, group).theta_weights)
             if getattr(self, group).theta_batch < 0:
                 raise ValueError(f"{group}.theta_batch must be non-negative")
             kinds = MODELS + (("auto",) if group == "predictor" else ())
@@ -289,7 +296,7 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             "hidden": d.shared_hidden if d.model == "shared" else d.hidden,
             "head_hidden": config.head_hidden,
             "predictor_hidden": p.shared_hidden if p.model == "shared" else p.hidden,
-            **shared_architecture(scenario, d.model, p.model)}
+            **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights)}
 
 
 def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
