@@ -41,9 +41,11 @@ from .models import DRQN, N_ACTIONS, LSTMState, Predictor
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
 
-THETA_LAYERS = {"drqn": ("fc", "q"), "predictor": ("fc", "categorical", "mean", "end_fc", "end")}
-"""the layers of each shared network whose weights θ may enter (``theta_weights``; the LSTM's gates and
-every other layer take θ in their bias only)"""
+THETA_LAYERS = {"drqn": ("lstm_input", "lstm_recurrent", "fc", "q"),
+                "predictor": ("lstm_input", "lstm_recurrent", "fc", "categorical", "mean", "end_fc", "end")}
+"""the layers of each shared network whose weights θ may enter (``theta_weights``): lstm_input /
+lstm_recurrent the LSTM's input / recurrent weights (:class:`ThetaLSTM`), the others head layers
+(:class:`SharedLinear`); a layer not named takes θ in its bias only"""
 
 
 def theta_layers(network: str, spec: str | list | tuple) -> tuple[str, ...]:
@@ -114,6 +116,74 @@ class SharedLSTM(nn.Module):
         n = features.shape[0]
         return {"w_x": self.w_x.detach().expand(n, -1, -1).clone(), "w_h": self.w_h.detach().expand(n, -1, -1).clone(),
                 "bias": self.theta_bias(features).detach()[:, None].clone()}
+
+
+class ThetaLSTM(SharedLSTM):
+    """A :class:`SharedLSTM` whose input weights (``input_weights``) and/or recurrent weights
+    (``recurrent_weights``) θ enters as well: W_x,θ = W_x + Σ_f c_θf W_x,f, W_h,θ = W_h + Σ_f c_θf W_h,f
+    (each W_·,f initially zero, so it starts as the additive LSTM of the same seed). The gates then hold
+    products of what is observed (and what the summary holds) with θ's cells. W_·,θ of the served θ
+    rows are formed once per call; the input part is one lookup for the whole sequence."""
+
+    def __init__(self, n_features: int, n_inputs: int, hidden: int, generator: torch.Generator,
+                 input_weights: bool = True, recurrent_weights: bool = False):
+        super().__init__(n_features, n_inputs, hidden, generator)
+        self.w_xf = nn.Parameter(torch.zeros(n_features, n_inputs, 4 * hidden)) if input_weights else None
+        self.w_hf = nn.Parameter(torch.zeros(n_features, hidden, 4 * hidden)) if recurrent_weights else None
+
+    @staticmethod
+    def _theta(base: torch.Tensor, maps: torch.Tensor | None, features: torch.Tensor) -> torch.Tensor:
+        n = features.shape[0]
+        if maps is None:
+            return base.expand(n, -1, -1)
+        return torch.addmm(base.reshape(1, -1), features, maps.reshape(maps.shape[0], -1)).reshape(n, *base.shape)
+
+    def theta_inputs(self, features: torch.Tensor) -> torch.Tensor:
+        """W_x,θ of every θ, [Θ, n_inputs, 4H]."""
+        return self._theta(self.w_x, self.w_xf, features)
+
+    def theta_recurrent(self, features: torch.Tensor) -> torch.Tensor:
+        """W_h,θ of every θ, [Θ, H, 4H]."""
+        return self._theta(self.w_h, self.w_hf, features)
+
+    def forward(self, z: torch.Tensor, features: torch.Tensor,
+                state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """As :meth:`SharedLSTM.forward`, with θ's weights (a recurrence over [Θ, B, ·], as the ensemble's)."""
+        n, b, t = z.shape
+        hd = self.hidden
+        if state is None:
+            h, c = torch.zeros(n, b, hd), torch.zeros(n, b, hd)
+        else:
+            h, c = state
+        n_inputs = self.w_x.shape[0]
+        offsets = (torch.arange(n) * n_inputs)[:, None, None]
+        gx = F.embedding(z + offsets, self.theta_inputs(features).reshape(n * n_inputs, -1)) \
+            + self.theta_bias(features)[:, None, None]  # [Θ, B, T, 4H]
+        w_h = self.theta_recurrent(features) if self.w_hf is not None else None
+        outs = []
+        for gx_k in gx.unbind(2):
+            if w_h is None:  # one matmul for every θ
+                g = torch.addmm(gx_k.reshape(n * b, -1), h.reshape(n * b, hd), self.w_h).reshape(n, b, -1)
+            else:
+                g = torch.baddbmm(gx_k, h, w_h)  # [Θ, B, 4H]
+            s = torch.sigmoid(g)
+            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
+            h = s[..., 3 * hd:] * torch.tanh(c)
+            outs.append(h)
+        return torch.stack(outs, dim=2), (h, c)
+
+    def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"w_x": self.theta_inputs(features).detach().clone(),
+                "w_h": self.theta_recurrent(features).detach().clone(),
+                "bias": self.theta_bias(features).detach()[:, None].clone()}
+
+
+def _lstm(n_features: int, n_inputs: int, hidden: int, generator: torch.Generator,
+          layers: tuple[str, ...]) -> SharedLSTM:
+    """The shared LSTM, with θ in its input / recurrent weights where ``layers`` name lstm_input / lstm_recurrent."""
+    if "lstm_input" in layers or "lstm_recurrent" in layers:
+        return ThetaLSTM(n_features, n_inputs, hidden, generator, "lstm_input" in layers, "lstm_recurrent" in layers)
+    return SharedLSTM(n_features, n_inputs, hidden, generator)
 
 
 class SharedLinear(nn.Module):
@@ -204,7 +274,7 @@ class SharedDRQN(_Conditioned):
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
         self.theta_weights = tw = theta_layers("drqn", theta_weights)
-        self.lstm = SharedLSTM(c, n_cells, hidden, g)
+        self.lstm = _lstm(c, n_cells, hidden, g, tw)
         self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
         self.q = SharedLinear(c, head_hidden, N_ACTIONS, g, "q" in tw)
 
@@ -234,7 +304,7 @@ class SharedPredictor(_Conditioned):
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
         self.theta_weights = tw = theta_layers("predictor", theta_weights)
-        self.lstm = SharedLSTM(c, n_cells, hidden, g)
+        self.lstm = _lstm(c, n_cells, hidden, g, tw)
         self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
         self.action_embedding = _uniform(g, (N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
         self.categorical = SharedLinear(c, head_hidden, n_cells, g, "categorical" in tw)

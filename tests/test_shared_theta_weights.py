@@ -17,7 +17,26 @@ from recorder import parse_scenario
 from conftest import TINY, assert_matches_reference
 from test_shared import reference_lstm
 
-ALL = {"drqn": "fc+q", "predictor": "fc+categorical+mean+end_fc+end"}
+
+def theta_reference_lstm(lstm, features, theta, z):
+    """LSTM θ as a plain nn.LSTM over (one-hot cell, c_θ) with its weights W_x,θ and W_h,θ (the additive
+    LSTM's reference where θ enters no weight)."""
+    from inference.shared import ThetaLSTM
+
+    if not isinstance(lstm, ThetaLSTM):
+        return reference_lstm(lstm, features, theta, z)
+    n_in, four_h = lstm.w_x.shape
+    ref = torch.nn.LSTM(n_in + features.shape[1], four_h // 4, batch_first=True)
+    with torch.no_grad():
+        ref.weight_ih_l0.copy_(torch.cat([lstm.theta_inputs(features)[theta], lstm.w_c]).T)
+        ref.weight_hh_l0.copy_(lstm.theta_recurrent(features)[theta].T)
+        ref.bias_ih_l0.copy_(lstm.bias[0])
+        ref.bias_hh_l0.zero_()
+    x = torch.cat([torch.nn.functional.one_hot(z, n_in).float(), features[theta].expand(*z.shape, -1)], dim=-1)
+    return ref(x)[0]
+
+HEADS = {"drqn": "fc+q", "predictor": "fc+categorical+mean+end_fc+end"}
+ALL = {k: "lstm_input+lstm_recurrent+" + v for k, v in HEADS.items()}
 
 
 def theta_linear(layer, features, theta, x):
@@ -31,14 +50,16 @@ def randomised(module, seed):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, p in module.named_parameters():
-            if name.endswith("w_f"):
+            if name.endswith(("w_f", "w_xf", "w_hf")):
                 p.copy_(torch.randn(p.shape, generator=g) * 0.3)
     return module
 
 
 @pytest.mark.parametrize("drqn_layers, predictor_layers", [
     (ALL["drqn"], ALL["predictor"]),
+    (HEADS["drqn"], HEADS["predictor"]),
     ("q", "categorical+end"),
+    ("lstm_recurrent", "lstm_input+fc"),
     ("", "fc"),
 ])
 def test_theta_weights_match_a_per_theta_reference_and_their_member_form(tiny, drqn_layers, predictor_layers):
@@ -50,10 +71,10 @@ def test_theta_weights_match_a_per_theta_reference_and_their_member_form(tiny, d
     drqn = randomised(SharedDRQN(f, n_cells, 8, 6, seed=3, theta_weights=drqn_layers), 0)
     pred = randomised(SharedPredictor(f, n_cells, 8, 6, seed=3, theta_weights=predictor_layers), 1)
     assert pred.theta_weights == theta_layers("predictor", predictor_layers)
-    assert sum(p.dim() == 3 for name, p in pred.named_parameters() if name.endswith("w_f")) == len(pred.theta_weights)
+    assert sum(name.endswith(("w_f", "w_xf", "w_hf")) for name, _ in pred.named_parameters()) == len(pred.theta_weights)
     z = torch.randint(0, n_cells, (n, b, t), generator=torch.Generator().manual_seed(0))
     actions = torch.randint(0, 4, (n, b, t), generator=torch.Generator().manual_seed(1))
-    q = assert_matches_reference(drqn, pred, z, actions, lambda lstm, m, x: reference_lstm(lstm, f, m, x),
+    q = assert_matches_reference(drqn, pred, z, actions, lambda lstm, m, x: theta_reference_lstm(lstm, f, m, x),
                                  lambda layer, m, x: theta_linear(layer, f, m, x), lambda m: pred.action_embedding,
                                  NO_ACTION)
     with torch.no_grad():
@@ -124,11 +145,13 @@ def test_theta_weights_bank_round_trips(theta_bank):
     scenario, out = theta_bank
     meta = json.loads((out / META_FILE).read_text())
     arch = meta["architecture"]
-    assert arch["drqn_theta_weights"] == ["fc", "q"]
-    assert arch["predictor_theta_weights"] == ["fc", "categorical", "mean", "end_fc", "end"]
+    assert arch["drqn_theta_weights"] == ["lstm_input", "lstm_recurrent", "fc", "q"]
+    assert arch["predictor_theta_weights"] == ["lstm_input", "lstm_recurrent", "fc", "categorical", "mean", "end_fc",
+                                               "end"]
     assert meta["train_config"]["predictor"]["theta_weights"] == ALL["predictor"]
     tensors = load_file(out / "weights.safetensors")
-    assert any(k.endswith("w_f") and v.abs().sum() > 0 for k, v in tensors.items())
+    for key in ("w_f", "w_xf", "w_hf"):
+        assert any(k.endswith(key) and v.abs().sum() > 0 for k, v in tensors.items()), key
     bank = load_bank(out, scenario)
     drqn, pred, blind = build_bank_models(arch, scenario)
     for prefix, module in (("drqn.", drqn), ("predictor.", pred), ("blind.", blind)):
@@ -148,6 +171,7 @@ def test_theta_weights_bank_round_trips(theta_bank):
     ("predictor_theta_weights", ["lstm"]),
     ("predictor_theta_weights", "categorical"),
     ("drqn_theta_weights", ["q", "fc"]),
+    ("drqn_theta_weights", ["fc", "fc", "q"]),
     ("predictor_theta_weights", []),
 ])
 def test_bad_theta_weights_record_is_an_error(theta_bank, tmp_path, field, value):
