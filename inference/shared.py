@@ -11,15 +11,23 @@ gate inputs at every step and to every head layer's bias:
 so the number of parameters does not grow with Θ, and what is learned in one θ (how to walk the
 maze, what an observation means) serves every θ.
 
+θ may also enter a layer's weights (``theta_weights``, :data:`THETA_LAYERS`): W_θ = W + Σ_f c_θf W_f,
+one matrix per cell option f (zero at the start). Such a layer forms the products of its input (where
+the robot is, what it did) with θ's cells, which a bias alone cannot: measured on ``hundred`` (128 θ),
+θ in every head layer of the predictors took the prediction model alone from 0.5 to 0.9 of the exact
+observation model's mean P(true θ).
+
 The interfaces are the ensembles' (``forward(z [Θ, B, T], state) -> (out [Θ, B, T, ...], state)``,
 the predictor's ``heads`` / ``end_logit`` / ``initial_summary``), so training runs unchanged. Since θ
-enters only additively, :meth:`SharedDRQN.as_members` / :meth:`SharedPredictor.as_members` give the
-per-θ ensemble that computes exactly the same function (c_θ W_c folded into member θ's biases): a
-loaded shared bank is served by the same batched filter as a per-θ one.
+enters each member's parameters as a function of c_θ alone, :meth:`SharedDRQN.as_members` /
+:meth:`SharedPredictor.as_members` give the per-θ ensemble that computes exactly the same function
+(c_θ W_c folded into member θ's biases, W_θ into its weights): a loaded shared bank is served by the
+same batched filter as a per-θ one.
 
 A bank records which kind each network is in its ``architecture`` (``drqn_model``,
 ``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
-``theta_features`` (C); :func:`check_architecture` checks both on load.
+``theta_features`` (C), and with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
+(the layers; absent: none); :func:`check_architecture` checks them on load.
 """
 
 from __future__ import annotations
