@@ -37,7 +37,7 @@ class DRQNConfig:
     """LSTM width of the shared DRQN (``model`` shared; it serves every θ, so it is wider)"""
     theta_weights: str = ""
     """layers of a shared DRQN whose weights θ enters (W_θ = W + Σ_f c_θf W_f, :mod:`inference.shared`),
-    +-joined among fc and q; "" none (θ in the biases only)"""
+    +-joined among lstm_input, lstm_recurrent, fc and q; "" none (θ in the biases only)"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -131,9 +131,11 @@ class PredictorConfig:
     """most configurations for which ``auto`` trains per-θ predictors (their cost grows with Θ)"""
     shared_hidden: int = SHARED_PREDICTOR_HIDDEN
     """LSTM width of the shared predictors (``model`` shared)"""
-    theta_weights: str = ""
-    """layers of shared predictors whose weights θ enters (as ``drqn.theta_weights``), +-joined among fc,
-    categorical, mean, end_fc and end; "" none (θ in the biases only)"""
+    theta_weights: str = "fc+categorical+mean+end_fc+end"
+    """layers of shared predictors whose weights θ enters (as ``drqn.theta_weights``), +-joined among
+    lstm_input, lstm_recurrent, fc, categorical, mean, end_fc and end; "" none (θ in the biases only, the
+    banks written before). The default, every head layer, took ``hundred``'s learned/exact from 0.29 to
+    0.45 (predictors retrained on one DRQN); θ in the LSTM's weights too gave no more (0.43)"""
     theta_batch: int = 32
     """shared predictors' configurations per gradient step (as ``drqn.theta_batch``); their datasets then
     hold ``episodes · theta_batch / Θ`` episodes per θ, at least ``min_episodes``, so the data and its cost
