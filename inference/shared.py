@@ -11,15 +11,23 @@ gate inputs at every step and to every head layer's bias:
 so the number of parameters does not grow with Θ, and what is learned in one θ (how to walk the
 maze, what an observation means) serves every θ.
 
+θ may also enter a layer's weights (``theta_weights``, :data:`THETA_LAYERS`): W_θ = W + Σ_f c_θf W_f,
+one matrix per cell option f (zero at the start). Such a layer forms the products of its input (where
+the robot is, what it did) with θ's cells, which a bias alone cannot: measured on ``hundred`` (128 θ),
+θ in every head layer of the predictors took the prediction model alone from 0.5 to 0.9 of the exact
+observation model's mean P(true θ).
+
 The interfaces are the ensembles' (``forward(z [Θ, B, T], state) -> (out [Θ, B, T, ...], state)``,
 the predictor's ``heads`` / ``end_logit`` / ``initial_summary``), so training runs unchanged. Since θ
-enters only additively, :meth:`SharedDRQN.as_members` / :meth:`SharedPredictor.as_members` give the
-per-θ ensemble that computes exactly the same function (c_θ W_c folded into member θ's biases): a
-loaded shared bank is served by the same batched filter as a per-θ one.
+enters each member's parameters as a function of c_θ alone, :meth:`SharedDRQN.as_members` /
+:meth:`SharedPredictor.as_members` give the per-θ ensemble that computes exactly the same function
+(c_θ W_c folded into member θ's biases, W_θ into its weights): a loaded shared bank is served by the
+same batched filter as a per-θ one.
 
 A bank records which kind each network is in its ``architecture`` (``drqn_model``,
 ``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
-``theta_features`` (C); :func:`check_architecture` checks both on load.
+``theta_features`` (C), and with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
+(the layers; absent: none); :func:`check_architecture` checks them on load.
 """
 
 from __future__ import annotations
@@ -40,6 +48,24 @@ from .models import DRQN, N_ACTIONS, LSTMState, Predictor, lstm_recurrence
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
+
+THETA_LAYERS = {"drqn": ("lstm_input", "lstm_recurrent", "fc", "q"),
+                "predictor": ("lstm_input", "lstm_recurrent", "fc", "categorical", "mean", "end_fc", "end")}
+"""the layers of each shared network whose weights θ may enter (``theta_weights``): lstm_input /
+lstm_recurrent the LSTM's input / recurrent weights (:class:`ThetaLSTM`), the others head layers
+(:class:`SharedLinear`); a layer not named takes θ in its bias only"""
+
+
+def theta_layers(network: str, spec: str | list | tuple) -> tuple[str, ...]:
+    """The layers of a shared ``network`` (drqn or predictor) named by ``spec`` (a +-joined string such as
+    ``categorical+end``, or a list; "" or [] none) whose weights are θ-conditioned, in the network's order;
+    a ValueError for a name it does not have."""
+    names = [x for x in spec.split("+") if x] if isinstance(spec, str) else list(spec)
+    known = THETA_LAYERS[network]
+    for name in names:
+        if not isinstance(name, str) or name not in known:
+            raise ValueError(f"{network} theta_weights: {name!r} is not one of {', '.join(known)}")
+    return tuple(x for x in known if x in names)
 
 
 def theta_features(scenario: Scenario) -> torch.Tensor:
@@ -100,29 +126,115 @@ class SharedLSTM(nn.Module):
                 "bias": self.theta_bias(features).detach()[:, None].clone()}
 
 
-class SharedLinear(nn.Module):
-    """One affine map for every θ, c_θ U added to the bias: x [Θ, ..., in] -> [Θ, ..., out]."""
+class ThetaLSTM(SharedLSTM):
+    """A :class:`SharedLSTM` whose input weights (``input_weights``) and/or recurrent weights
+    (``recurrent_weights``) θ enters as well: W_x,θ = W_x + Σ_f c_θf W_x,f, W_h,θ = W_h + Σ_f c_θf W_h,f
+    (each W_·,f initially zero, so it starts as the additive LSTM of the same seed). The gates then hold
+    products of what is observed (and what the summary holds) with θ's cells. W_·,θ of the served θ
+    rows are formed once per call; the input part is one lookup for the whole sequence."""
 
-    def __init__(self, n_features: int, n_in: int, n_out: int, generator: torch.Generator):
+    def __init__(self, n_features: int, n_inputs: int, hidden: int, generator: torch.Generator,
+                 input_weights: bool = True, recurrent_weights: bool = False):
+        super().__init__(n_features, n_inputs, hidden, generator)
+        self.w_xf = nn.Parameter(torch.zeros(n_features, n_inputs, 4 * hidden)) if input_weights else None
+        self.w_hf = nn.Parameter(torch.zeros(n_features, hidden, 4 * hidden)) if recurrent_weights else None
+
+    @staticmethod
+    def _theta(base: torch.Tensor, maps: torch.Tensor | None, features: torch.Tensor) -> torch.Tensor:
+        n = features.shape[0]
+        if maps is None:
+            return base.expand(n, -1, -1)
+        return torch.addmm(base.reshape(1, -1), features, maps.reshape(maps.shape[0], -1)).reshape(n, *base.shape)
+
+    def theta_inputs(self, features: torch.Tensor) -> torch.Tensor:
+        """W_x,θ of every θ, [Θ, n_inputs, 4H]."""
+        return self._theta(self.w_x, self.w_xf, features)
+
+    def theta_recurrent(self, features: torch.Tensor) -> torch.Tensor:
+        """W_h,θ of every θ, [Θ, H, 4H]."""
+        return self._theta(self.w_h, self.w_hf, features)
+
+    def forward(self, z: torch.Tensor, features: torch.Tensor,
+                state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
+        """As :meth:`SharedLSTM.forward`, with θ's weights (a recurrence over [Θ, B, ·], as the ensemble's)."""
+        n, b, t = z.shape
+        hd = self.hidden
+        if state is None:
+            h, c = torch.zeros(n, b, hd), torch.zeros(n, b, hd)
+        else:
+            h, c = state
+        n_inputs = self.w_x.shape[0]
+        offsets = (torch.arange(n) * n_inputs)[:, None, None]
+        gx = F.embedding(z + offsets, self.theta_inputs(features).reshape(n * n_inputs, -1)) \
+            + self.theta_bias(features)[:, None, None]  # [Θ, B, T, 4H]
+        w_h = self.theta_recurrent(features) if self.w_hf is not None else None
+        outs = []
+        for gx_k in gx.unbind(2):
+            if w_h is None:  # one matmul for every θ
+                g = torch.addmm(gx_k.reshape(n * b, -1), h.reshape(n * b, hd), self.w_h).reshape(n, b, -1)
+            else:
+                g = torch.baddbmm(gx_k, h, w_h)  # [Θ, B, 4H]
+            s = torch.sigmoid(g)
+            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
+            h = s[..., 3 * hd:] * torch.tanh(c)
+            outs.append(h)
+        return torch.stack(outs, dim=2), (h, c)
+
+    def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        return {"w_x": self.theta_inputs(features).detach().clone(),
+                "w_h": self.theta_recurrent(features).detach().clone(),
+                "bias": self.theta_bias(features).detach()[:, None].clone()}
+
+
+def _lstm(n_features: int, n_inputs: int, hidden: int, generator: torch.Generator,
+          layers: tuple[str, ...]) -> SharedLSTM:
+    """The shared LSTM, with θ in its input / recurrent weights where ``layers`` name lstm_input / lstm_recurrent."""
+    if "lstm_input" in layers or "lstm_recurrent" in layers:
+        return ThetaLSTM(n_features, n_inputs, hidden, generator, "lstm_input" in layers, "lstm_recurrent" in layers)
+    return SharedLSTM(n_features, n_inputs, hidden, generator)
+
+
+class SharedLinear(nn.Module):
+    """One affine map for every θ, c_θ U added to the bias: x [Θ, ..., in] -> [Θ, ..., out].
+
+    With ``theta_weights`` θ enters the weight too, multiplicatively: W_θ = W + Σ_f c_θf W_f (one
+    [in, out] matrix per cell option f, initially zero, so the layer starts as the additive one), and
+    x W_θ holds the products x_i c_θf that an additive bias cannot form (where the robot is and what it
+    does, times which cells θ opens). W_θ of the served θ rows is formed once per call (one matmul)."""
+
+    def __init__(self, n_features: int, n_in: int, n_out: int, generator: torch.Generator,
+                 theta_weights: bool = False):
         super().__init__()
         bound = 1.0 / math.sqrt(n_in)
         self.weight = _uniform(generator, (n_in, n_out), bound)
         self.w_c = _uniform(generator, (n_features, n_out), bound)
         self.bias = _uniform(generator, (1, n_out), bound)
+        self.w_f = nn.Parameter(torch.zeros(n_features, n_in, n_out)) if theta_weights else None
 
     def theta_bias(self, features: torch.Tensor) -> torch.Tensor:
         """b + c_θ U of every θ, [Θ, out]."""
         return torch.addmm(self.bias, features, self.w_c)
 
+    def theta_weight(self, features: torch.Tensor) -> torch.Tensor:
+        """W_θ = W + Σ_f c_θf W_f of every θ, [Θ, in, out] (W for every θ without ``theta_weights``)."""
+        n = features.shape[0]
+        if self.w_f is None:
+            return self.weight.expand(n, -1, -1)
+        return torch.addmm(self.weight.reshape(1, -1), features, self.w_f.reshape(self.w_f.shape[0], -1)) \
+            .reshape(n, *self.weight.shape)
+
     def forward(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         shape = x.shape
-        bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
-        return (x @ self.weight) + bias
+        if self.w_f is None:
+            bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
+            return (x @ self.weight) + bias
+        flat = x.reshape(shape[0], -1, shape[-1])  # [Θ, N, in]
+        out = torch.baddbmm(self.theta_bias(features)[:, None], flat, self.theta_weight(features))
+        return out.reshape(*shape[:-1], -1)
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state dict of the equivalent :class:`~inference.models.EnsembleLinear` of Θ members."""
-        n = features.shape[0]
-        return {"weight": self.weight.detach().expand(n, -1, -1).clone(),
+        return {"weight": self.theta_weight(features).detach().clone(),
                 "bias": self.theta_bias(features).detach()[:, None].clone()}
 
 
@@ -163,14 +275,16 @@ class SharedDRQN(_Conditioned):
 
     shared = True
 
-    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
+                 theta_weights: str | tuple[str, ...] = ()):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed)
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
-        self.lstm = SharedLSTM(c, n_cells, hidden, g)
-        self.fc = SharedLinear(c, hidden, head_hidden, g)
-        self.q = SharedLinear(c, head_hidden, N_ACTIONS, g)
+        self.theta_weights = tw = theta_layers("drqn", theta_weights)
+        self.lstm = _lstm(c, n_cells, hidden, g, tw)
+        self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
+        self.q = SharedLinear(c, head_hidden, N_ACTIONS, g, "q" in tw)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state)."""
@@ -191,18 +305,20 @@ class SharedPredictor(_Conditioned):
 
     shared = True
 
-    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0):
+    def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
+                 theta_weights: str | tuple[str, ...] = ()):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed + 1)
         c = features.shape[1]
         self.n_cells, self.head_hidden = n_cells, head_hidden
-        self.lstm = SharedLSTM(c, n_cells, hidden, g)
-        self.fc = SharedLinear(c, hidden, head_hidden, g)
+        self.theta_weights = tw = theta_layers("predictor", theta_weights)
+        self.lstm = _lstm(c, n_cells, hidden, g, tw)
+        self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
         self.action_embedding = _uniform(g, (N_ACTIONS + 1, head_hidden), 1.0 / math.sqrt(hidden))
-        self.categorical = SharedLinear(c, head_hidden, n_cells, g)
-        self.mean = SharedLinear(c, head_hidden, 2, g)
-        self.end_fc = SharedLinear(c, hidden, head_hidden, g)
-        self.end = SharedLinear(c, head_hidden, 1, g)
+        self.categorical = SharedLinear(c, head_hidden, n_cells, g, "categorical" in tw)
+        self.mean = SharedLinear(c, head_hidden, 2, g, "mean" in tw)
+        self.end_fc = SharedLinear(c, hidden, head_hidden, g, "end_fc" in tw)
+        self.end = SharedLinear(c, head_hidden, 1, g, "end" in tw)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
@@ -246,12 +362,20 @@ def model_kinds(architecture: dict) -> tuple[str, str]:
     return architecture.get("drqn_model", "members"), architecture.get("predictor_model", "members")
 
 
-def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str) -> dict:
-    """The architecture fields a bank with a shared network adds (none for per-θ members only)."""
+def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str,
+                        drqn_theta_weights: str = "", predictor_theta_weights: str = "") -> dict:
+    """The architecture fields a bank with a shared network adds (none for per-θ members only); a shared
+    network with θ-conditioned weights adds ``drqn_theta_weights`` / ``predictor_theta_weights``, the
+    list of those layers (absent: none, θ in the biases only, as every bank written before)."""
     if (drqn_model, predictor_model) == ("members", "members"):
         return {}
-    return {"drqn_model": drqn_model, "predictor_model": predictor_model,
-            "theta_features": int(sum(scenario.radices))}
+    out = {"drqn_model": drqn_model, "predictor_model": predictor_model, "theta_features": int(sum(scenario.radices))}
+    for network, model, spec in (("drqn", drqn_model, drqn_theta_weights),
+                                 ("predictor", predictor_model, predictor_theta_weights)):
+        layers = theta_layers(network, spec)
+        if layers and model == "shared":
+            out[f"{network}_theta_weights"] = list(layers)
+    return out
 
 
 def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, error: type[Exception]) -> None:
@@ -261,6 +385,18 @@ def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, 
         if key in architecture and architecture[key] not in MODELS:
             raise error(f"{meta_path}: field 'architecture.{key}' is {architecture[key]!r}, expected one of "
                         f"{', '.join(MODELS)}")
+    for network, kind in zip(("drqn", "predictor"), model_kinds(architecture), strict=True):
+        key = f"{network}_theta_weights"
+        if key in architecture:
+            value = architecture[key]
+            try:
+                ok = kind == "shared" and isinstance(value, list) and bool(value) \
+                    and list(theta_layers(network, value)) == value
+            except ValueError:
+                ok = False
+            if not ok:
+                raise error(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected a non-empty list of distinct layers "
+                            f"of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
     if "shared" in model_kinds(architecture):
         expected = int(sum(scenario.radices))
         value = architecture.get("theta_features")
@@ -281,10 +417,14 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
     if "shared" in (drqn_kind, predictor_kind):
         features = theta_features(scenario)
         if drqn_kind == "shared":
-            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed)
+            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
+                              theta_weights=a.get("drqn_theta_weights", ()))
         if predictor_kind == "shared":
-            predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed)
-            blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2)
+            tw = a.get("predictor_theta_weights", ())
+            predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed,
+                                        theta_weights=tw)
+            blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2,
+                                    theta_weights=tw)
     return drqn, predictor, blind
 
 
