@@ -156,29 +156,19 @@ class ThetaLSTM(SharedLSTM):
 
     def forward(self, z: torch.Tensor, features: torch.Tensor,
                 state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """As :meth:`SharedLSTM.forward`, with θ's weights (a recurrence over [Θ, B, ·], as the ensemble's)."""
+        """As :meth:`SharedLSTM.forward`, with θ's weights (with W_h,θ, the recurrence of a per-θ ensemble)."""
         n, b, t = z.shape
         hd = self.hidden
-        if state is None:
-            h, c = torch.zeros(n, b, hd), torch.zeros(n, b, hd)
-        else:
-            h, c = state
+        h, c = (torch.zeros(n, b, hd), torch.zeros(n, b, hd)) if state is None else state
         n_inputs = self.w_x.shape[0]
-        offsets = (torch.arange(n) * n_inputs)[:, None, None]
-        gx = F.embedding(z + offsets, self.theta_inputs(features).reshape(n * n_inputs, -1)) \
-            + self.theta_bias(features)[:, None, None]  # [Θ, B, T, 4H]
-        w_h = self.theta_recurrent(features) if self.w_hf is not None else None
-        outs = []
-        for gx_k in gx.unbind(2):
-            if w_h is None:  # one matmul for every θ
-                g = torch.addmm(gx_k.reshape(n * b, -1), h.reshape(n * b, hd), self.w_h).reshape(n, b, -1)
-            else:
-                g = torch.baddbmm(gx_k, h, w_h)  # [Θ, B, 4H]
-            s = torch.sigmoid(g)
-            c = s[..., hd: 2 * hd] * c + s[..., :hd] * torch.tanh(g[..., 2 * hd: 3 * hd])
-            h = s[..., 3 * hd:] * torch.tanh(c)
-            outs.append(h)
-        return torch.stack(outs, dim=2), (h, c)
+        zt = z.transpose(1, 2) + (torch.arange(n) * n_inputs)[:, None, None]  # [Θ, T, B]
+        gx = F.embedding(zt, self.theta_inputs(features).reshape(n * n_inputs, -1)) \
+            + self.theta_bias(features)[:, None, None]  # [Θ, T, B, 4H]
+        if self.w_hf is not None:
+            return lstm_recurrence(gx, self.theta_recurrent(features), h, c)
+        out, (h, c) = lstm_recurrence(gx.transpose(0, 1).reshape(1, t, n * b, 4 * hd), self.w_h[None],
+                                      h.reshape(1, n * b, hd), c.reshape(1, n * b, hd))  # one matmul per step
+        return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"w_x": self.theta_inputs(features).detach().clone(),
