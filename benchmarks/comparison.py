@@ -1,7 +1,10 @@
 """The paper's comparison on any scenario with a trained bank: fresh recordings (a seed the bank never
 saw) through the six methods, each method beside its exact limit. Prints mean P(true θ) at steps
 14/30/50/100 and over steps 1..100, and the comparison row (ratios to the limits, the two gaps).
+``--eta-scales 0.5,1,2`` also replays ``learned`` with its behaviour model's η scaled (the bank's η × s):
+a check of whether the learned π_θ falls short of the planner's by its temperature.
 Usage: python benchmarks/comparison.py --scenario FILE --bank DIR [--agent planner] [--episodes 10] [--seed 31]
+       [--eta-scales S,...]
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=31, help="recording seed (unused in training)")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated; the comparison needs the "
                         "first four")
+    parser.add_argument("--eta-scales", default="", help="comma-separated factors of the bank's η for extra "
+                        "`learned` replays (behaviour model's temperature)")
     args = parser.parse_args()
     import inference.learned  # noqa: F401  registers the drqn agent
 
@@ -49,6 +54,16 @@ def main() -> None:
     print(f"{scenario.name}: {scenario.n_theta} configurations, {len(episodes)} {args.agent} recordings, seed {args.seed}")
     print(M.headline(results))
     print(M.comparison(results))
+    if args.eta_scales:
+        from inference.bank import load_bank
+
+        eta = load_bank(args.bank, scenario).eta  # the shipped bank's when --bank is not given
+        rows = []
+        for scale in (float(x) for x in args.eta_scales.split(",")):
+            frame = infer_episodes(episodes, "learned", eta=eta * scale, quiet=True, bank=args.bank)[0]
+            rows.append(M.headline(frame).with_columns(pl.lit(scale).alias("eta_scale"), pl.lit(eta * scale).alias("eta")))
+        print("learned with the behaviour model's η scaled")
+        print(pl.concat(rows).select("eta_scale", "eta", pl.exclude("eta_scale", "eta", M.R.METHOD)))
 
 
 if __name__ == "__main__":
