@@ -96,3 +96,16 @@ def assert_matches_reference(drqn, pred, z, actions, lstm, linear, embedding, no
             feat_none = torch.relu(linear(pred.fc, m, hp) + embedding(m)[no_action])
             assert torch.allclose(logits_all[m, :, :, no_action], linear(pred.categorical, m, feat_none), atol=1e-5)
     return q
+
+
+def bank_with_architecture_field(bank: Path, tmp_path: Path, field: str, value) -> Path:
+    """A copy of the bank folder ``bank`` whose bank.json has ``architecture[field] = value``."""
+    import json
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(bank, broken)
+    meta = json.loads((broken / "bank.json").read_text())
+    meta["architecture"][field] = value
+    (broken / "bank.json").write_text(json.dumps(meta))
+    return broken

@@ -2,7 +2,6 @@
 bank is served in, training with the quick preset, shared banks on disk and through `percept infer`."""
 
 import json
-import shutil
 
 import numpy as np
 import polars as pl
@@ -17,7 +16,7 @@ from inference.shared import SharedDRQN, SharedPredictor, theta_features
 from inference.training import demonstrations, networks, preset, train
 from recorder import make_agent, parse_scenario, read, record
 
-from conftest import TINY, assert_matches_reference
+from conftest import TINY, assert_matches_reference, bank_with_architecture_field
 from test_learned import TINY_EXIT
 
 
@@ -148,11 +147,7 @@ def test_bad_shared_architecture_is_an_error(shared_bank, tmp_path, field, value
     """A shared bank whose architecture record names an unknown kind of network or another number of
     cell options fails to load with an error naming bank.json and the field."""
     scenario, out = shared_bank
-    broken = tmp_path / "broken"
-    shutil.copytree(out, broken)
-    meta = json.loads((broken / META_FILE).read_text())
-    meta["architecture"][field] = value
-    (broken / META_FILE).write_text(json.dumps(meta))
+    broken = bank_with_architecture_field(out, tmp_path, field, value)
     with pytest.raises(BankError, match=f"bank.json: field '{message}'"):
         load_bank(broken, scenario)
 

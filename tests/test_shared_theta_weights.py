@@ -2,7 +2,6 @@
 reference, the member form a bank is served in, the architecture record and a bank's round trip."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
@@ -14,7 +13,7 @@ from inference.shared import SharedDRQN, SharedPredictor, shared_architecture, t
 from inference.training import networks, preset, train
 from recorder import parse_scenario
 
-from conftest import TINY, assert_matches_reference
+from conftest import TINY, assert_matches_reference, bank_with_architecture_field
 from test_shared import reference_lstm
 
 
@@ -177,10 +176,6 @@ def test_theta_weights_bank_round_trips(theta_bank):
 def test_bad_theta_weights_record_is_an_error(theta_bank, tmp_path, field, value):
     """A record naming an unknown layer, not a list, out of order or empty fails to load, naming the field."""
     scenario, out = theta_bank
-    broken = tmp_path / "broken"
-    shutil.copytree(out, broken)
-    meta = json.loads((broken / META_FILE).read_text())
-    meta["architecture"][field] = value
-    (broken / META_FILE).write_text(json.dumps(meta))
+    broken = bank_with_architecture_field(out, tmp_path, field, value)
     with pytest.raises(BankError, match=f"bank.json: field 'architecture.{field}'"):
         load_bank(broken, scenario)
