@@ -117,6 +117,22 @@ class _LSTMRecurrence(torch.autograd.Function):
 _ONE = torch.tensor(1.0)
 
 
+def gate_inputs(z: torch.Tensor, theta_dim: int, w_x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """An LSTM's gate inputs W_x,θ[z] + b_θ [..., 4H] of the inputs ``z`` (long, θ along ``theta_dim``, any
+    layout the caller's recurrence wants), with per-θ W_ih rows ``w_x`` [Θ, F, 4H] (or one table [F, 4H] for
+    every θ) and per-θ biases ``bias`` [Θ, 4H]. A sequence with at least F inputs per θ takes one lookup in a
+    table of the rows plus the bias (Θ · F sums); a shorter one adds the bias after its lookups. Either way
+    each entry is the same single sum, bit for bit."""
+    n, f = z.shape[theta_dim], w_x.shape[-2]
+    at_theta = [n if d == theta_dim else 1 for d in range(z.dim())]
+    offsets = (torch.arange(n) * f).view(at_theta)
+    if z.numel() >= n * f:
+        return F.embedding(z + offsets, (w_x + bias[:, None]).reshape(n * f, -1))
+    if w_x.dim() == 2:
+        return F.embedding(z, w_x) + bias.view(*at_theta, -1)
+    return F.embedding(z + offsets, w_x.reshape(n * f, -1)) + bias.view(*at_theta, -1)
+
+
 def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor
                     ) -> tuple[torch.Tensor, LSTMState]:
     """An LSTM's recurrence for G independent weight sets at once: gate inputs ``gx`` [G, T, N, 4H]
@@ -158,15 +174,9 @@ class EnsembleLSTM(nn.Module):
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] long; returns (hidden outputs [Θ, B, T, H], final state)."""
-        n, b, t = z.shape
-        h, c = self.initial_state(b) if state is None else state
-        n_inputs = self.w_x.shape[1]
-        zt = z.transpose(1, 2) + (torch.arange(n) * n_inputs)[:, None, None]  # [Θ, T, B] rows of the members' tables
-        if b * t >= n_inputs:  # gate inputs from one lookup in a table of W_ih rows plus the bias (the same sums)
-            gx = F.embedding(zt, (self.w_x + self.bias).reshape(n * n_inputs, -1))
-        else:  # a short sequence: fewer sums without the table
-            gx = F.embedding(zt, self.w_x.reshape(n * n_inputs, -1)) + self.bias[:, None]
-        return lstm_recurrence(gx, self.w_h, h, c)  # gx [Θ, T, B, 4H]
+        h, c = self.initial_state(z.shape[1]) if state is None else state
+        gx = gate_inputs(z.transpose(1, 2), 0, self.w_x, self.bias[:, 0])  # [Θ, T, B, 4H]
+        return lstm_recurrence(gx, self.w_h, h, c)
 
 
 class EnsembleLinear(nn.Module):

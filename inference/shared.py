@@ -44,7 +44,7 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import DRQN, N_ACTIONS, LSTMState, Predictor, lstm_recurrence
+from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -99,24 +99,26 @@ class SharedLSTM(nn.Module):
         """b + c_θ W_c of every θ, [Θ, 4H]."""
         return torch.addmm(self.bias, features, self.w_c)
 
+    def inputs(self, features: torch.Tensor) -> torch.Tensor:
+        """W_ih rows: one table [F, 4H] for every θ (:class:`ThetaLSTM`: per θ, [Θ, F, 4H])."""
+        return self.w_x
+
+    def recurrent(self, features: torch.Tensor) -> torch.Tensor | None:
+        """Recurrent weights per θ [Θ, H, 4H], or None: ``w_h`` for every θ (:class:`ThetaLSTM`: per θ)."""
+        return None
+
     def forward(self, z: torch.Tensor, features: torch.Tensor,
                 state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] long, ``features`` [Θ, C]; returns (hidden outputs [Θ, B, T, H], final state)."""
         n, b, t = z.shape
         hd = self.hidden
-        if state is None:
-            h, c = torch.zeros(1, n * b, hd), torch.zeros(1, n * b, hd)
-        else:
-            h, c = (s.reshape(1, n * b, hd) for s in state)
-        zt = z.permute(2, 0, 1)  # [T, Θ, B]
-        bias = self.theta_bias(features)[:, None]  # [Θ, 1, 4H]
-        if b * t >= self.w_x.shape[0]:  # one lookup in a table of W_ih rows plus θ's bias per θ (the same sums)
-            offsets = (torch.arange(n) * self.w_x.shape[0])[:, None]
-            gx = F.embedding(zt + offsets, (self.w_x + bias).reshape(-1, 4 * hd))
-        else:  # a short sequence: fewer sums without the table
-            gx = F.embedding(zt, self.w_x) + bias
-        out, (h, c) = lstm_recurrence(gx.reshape(1, t, n * b, 4 * hd), self.w_h[None], h, c)  # one matmul per
-        # step for every θ
+        h, c = (torch.zeros(n, b, hd), torch.zeros(n, b, hd)) if state is None else state
+        w_x, w_h, bias = self.inputs(features), self.recurrent(features), self.theta_bias(features)
+        if w_h is not None:  # per-θ recurrent weights: the recurrence of a per-θ ensemble
+            return lstm_recurrence(gate_inputs(z.transpose(1, 2), 0, w_x, bias), w_h, h, c)
+        gx = gate_inputs(z.permute(2, 0, 1), 1, w_x, bias)  # [T, Θ, B, 4H]
+        out, (h, c) = lstm_recurrence(gx.reshape(1, t, n * b, 4 * hd), self.w_h[None], h.reshape(1, n * b, hd),
+                                      c.reshape(1, n * b, hd))  # one matmul per step for every θ
         return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -154,21 +156,11 @@ class ThetaLSTM(SharedLSTM):
         """W_h,θ of every θ, [Θ, H, 4H]."""
         return self._theta(self.w_h, self.w_hf, features)
 
-    def forward(self, z: torch.Tensor, features: torch.Tensor,
-                state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """As :meth:`SharedLSTM.forward`, with θ's weights (with W_h,θ, the recurrence of a per-θ ensemble)."""
-        n, b, t = z.shape
-        hd = self.hidden
-        h, c = (torch.zeros(n, b, hd), torch.zeros(n, b, hd)) if state is None else state
-        n_inputs = self.w_x.shape[0]
-        zt = z.transpose(1, 2) + (torch.arange(n) * n_inputs)[:, None, None]  # [Θ, T, B]
-        gx = F.embedding(zt, self.theta_inputs(features).reshape(n * n_inputs, -1)) \
-            + self.theta_bias(features)[:, None, None]  # [Θ, T, B, 4H]
-        if self.w_hf is not None:
-            return lstm_recurrence(gx, self.theta_recurrent(features), h, c)
-        out, (h, c) = lstm_recurrence(gx.transpose(0, 1).reshape(1, t, n * b, 4 * hd), self.w_h[None],
-                                      h.reshape(1, n * b, hd), c.reshape(1, n * b, hd))  # one matmul per step
-        return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
+    def inputs(self, features: torch.Tensor) -> torch.Tensor:
+        return self.w_x if self.w_xf is None else self.theta_inputs(features)
+
+    def recurrent(self, features: torch.Tensor) -> torch.Tensor | None:
+        return None if self.w_hf is None else self.theta_recurrent(features)
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         return {"w_x": self.theta_inputs(features).detach().clone(),
