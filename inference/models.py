@@ -282,6 +282,17 @@ def flush_denormal():
             torch.set_flush_denormal(False)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch's intra-op threads set to ``n`` while inside, the previous count restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def take_members(module: nn.Module, index: torch.Tensor) -> nn.Module:
     """A copy of an ensemble ``module`` whose members are ``module``'s members ``index`` [E] (repeats
     allowed): every parameter is gathered along its leading θ axis."""

@@ -24,7 +24,7 @@ from recorder.storage import location
 from .bank import META_FILE as BANK_META_FILE
 from .bank import BankError, check_tensors, read_model_files, shipped_bank, write_model_files
 from .methods import register_method
-from .models import flush_denormal
+from .models import flush_denormal, torch_threads
 
 WEIGHTS_FILE = "supervised.safetensors"
 META_FILE = "supervised.json"
@@ -73,15 +73,13 @@ def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thet
     labels = torch.as_tensor(thetas, dtype=torch.long)
     losses = []
     threads = torch.get_num_threads()
-    try:  # of two threads, one: its steps are too small to share (passive OpenMP threads sleep between them)
-        torch.set_num_threads(1 if threads <= 2 else threads)
-        with flush_denormal():  # saturated LSTM gates make denormals, and slow matmuls
-            for _ in range(config.epochs):
-                losses.append(_epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta))
-                if progress is not None:
-                    progress(1)
-    finally:
-        torch.set_num_threads(threads)
+    # of two threads, one: its steps are too small to share (passive OpenMP threads sleep between them);
+    # saturated LSTM gates make denormals, which slow matmuls
+    with torch_threads(1 if threads <= 2 else threads), flush_denormal():
+        for _ in range(config.epochs):
+            losses.append(_epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta))
+            if progress is not None:
+                progress(1)
     model.eval()
     return model, losses
 

@@ -38,7 +38,7 @@ from recorder.agents import PlannerAgent
 from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch_checkpoint, save_bank,
                     write_model_files)
 from ..learned import DrqnAgent
-from ..models import DRQN, flush_denormal, take_members
+from ..models import DRQN, flush_denormal, take_members, torch_threads
 from ..shared import build_bank_models, is_shared, serving
 from . import episodes as E
 from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
@@ -212,27 +212,26 @@ class _Run:
                         self.config.seed, self.members)
         threads = torch.get_num_threads()
         self.pool = pool = ThreadPoolExecutor(2) if threads == 2 else None  # more threads: each phase uses them all
-        try:
-            if pool is not None:
-                torch.set_num_threads(1)
-                self.beside = beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
-            self.train_drqn()
-            data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
-            data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
-            self.fit("predictor", data, 3)
-            if pool is None:
-                self.fit("blind", blind_data, 6)
-            else:
-                while not wait([beside], timeout=max(1.0, self.config.schedule.checkpoint_every_s)).done:
-                    self.checkpoint()
-                beside.result()  # its error, if any
-                self.beside = None
-        finally:
-            if pool is not None:
-                self.stop.set()  # an interrupted run: the fit beside ends after its step
-                pool.shutdown()
-                self.pool = None
-                torch.set_num_threads(threads)
+        with torch_threads(threads if pool is None else 1):  # restored after the pool has shut down
+            try:
+                if pool is not None:
+                    self.beside = beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
+                self.train_drqn()
+                data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
+                data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
+                self.fit("predictor", data, 3)
+                if pool is None:
+                    self.fit("blind", blind_data, 6)
+                else:
+                    while not wait([beside], timeout=max(1.0, self.config.schedule.checkpoint_every_s)).done:
+                        self.checkpoint()
+                    beside.result()  # its error, if any
+                    self.beside = None
+            finally:
+                if pool is not None:
+                    self.stop.set()  # an interrupted run: the fit beside ends after its step
+                    pool.shutdown()
+                    self.pool = None
         per_theta = evaluate(self.scenario, self.drqn, self.eta, self.config.schedule.eval_episodes, self.config.seed,
                              members=self.members, per_theta_only=True)
         for name, d in (("predictor", data), ("blind", blind_data)):
