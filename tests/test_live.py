@@ -122,10 +122,7 @@ def test_live_view_logs_what_the_archetypes_logged(case, rescue, tiny, tmp_path)
 
     name, method_name = case.split("-", 1)
     scenario = tiny if name == "tiny" else rescue
-    try:
-        method = make_method("exact" if method_name == "no-theta" else method_name, scenario, eta=scenario.eta)
-    except Exception as e:  # no model bank installed here
-        pytest.skip(f"{method_name}: {type(e).__name__}: {e}")
+    method = make_method("exact" if method_name == "no-theta" else method_name, scenario, eta=scenario.eta)
     roll = simulate(scenario, make_agent("planner", scenario), np.array([1, 4]) % scenario.n_theta, seed=3)
     theta_true = None if method_name == "no-theta" else True
     rr.set_strict_mode(True)
