@@ -79,6 +79,15 @@ def _uniform(generator: torch.Generator, shape: tuple[int, ...], bound: float) -
     return nn.Parameter((torch.rand(shape, generator=generator) * 2 - 1) * bound)
 
 
+def _theta_weights(base: torch.Tensor, maps: torch.Tensor | None, features: torch.Tensor) -> torch.Tensor:
+    """W_θ = W + Σ_f c_θf W_f of every θ [Θ, *W's shape], one matmul (``base`` W, ``maps`` the W_f
+    [C, *W's shape]); ``base`` for every θ (a view) where ``maps`` is None."""
+    n = features.shape[0]
+    if maps is None:
+        return base.expand(n, *base.shape)
+    return torch.addmm(base.reshape(1, -1), features, maps.reshape(maps.shape[0], -1)).reshape(n, *base.shape)
+
+
 class SharedLSTM(nn.Module):
     """One single-layer LSTM over a discrete input 0..n_inputs-1 for every θ, θ's features c_θ added to
     the gate inputs at every step. Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`."""
@@ -141,20 +150,13 @@ class ThetaLSTM(SharedLSTM):
         self.w_xf = nn.Parameter(torch.zeros(n_features, n_inputs, 4 * hidden)) if input_weights else None
         self.w_hf = nn.Parameter(torch.zeros(n_features, hidden, 4 * hidden)) if recurrent_weights else None
 
-    @staticmethod
-    def _theta(base: torch.Tensor, maps: torch.Tensor | None, features: torch.Tensor) -> torch.Tensor:
-        n = features.shape[0]
-        if maps is None:
-            return base.expand(n, -1, -1)
-        return torch.addmm(base.reshape(1, -1), features, maps.reshape(maps.shape[0], -1)).reshape(n, *base.shape)
-
     def theta_inputs(self, features: torch.Tensor) -> torch.Tensor:
         """W_x,θ of every θ, [Θ, n_inputs, 4H]."""
-        return self._theta(self.w_x, self.w_xf, features)
+        return _theta_weights(self.w_x, self.w_xf, features)
 
     def theta_recurrent(self, features: torch.Tensor) -> torch.Tensor:
         """W_h,θ of every θ, [Θ, H, 4H]."""
-        return self._theta(self.w_h, self.w_hf, features)
+        return _theta_weights(self.w_h, self.w_hf, features)
 
     def inputs(self, features: torch.Tensor) -> torch.Tensor:
         return self.w_x if self.w_xf is None else self.theta_inputs(features)
@@ -199,11 +201,7 @@ class SharedLinear(nn.Module):
 
     def theta_weight(self, features: torch.Tensor) -> torch.Tensor:
         """W_θ = W + Σ_f c_θf W_f of every θ, [Θ, in, out] (W for every θ without ``theta_weights``)."""
-        n = features.shape[0]
-        if self.w_f is None:
-            return self.weight.expand(n, -1, -1)
-        return torch.addmm(self.weight.reshape(1, -1), features, self.w_f.reshape(self.w_f.shape[0], -1)) \
-            .reshape(n, *self.weight.shape)
+        return _theta_weights(self.weight, self.w_f, features)
 
     def forward(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
         shape = x.shape
