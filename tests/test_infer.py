@@ -217,8 +217,10 @@ def test_streamed_infer_equals_one_batch(tmp_path, rescue_recordings, method):
         frames[batch] = pl.read_parquet(out).sort(R.RECORDING, R.STEP)
         assert not any(p.name.startswith(".") for p in tmp_path.iterdir())  # no parts left behind
     assert frames[3].height == frames[1000].height > 0
-    # exact: bit for bit; learned: float32 matmuls over other batch compositions round differently
-    assert_frame_equal(frames[3], frames[1000], check_exact=method == "exact", abs_tol=1e-6)
+    # exact: bit for bit; learned: float32 matmuls over other batch compositions round differently, by
+    # up to 2.7e-6 in the entropy and 2.3e-6 in a marginal after 100 steps on an AMD EPYC (MKL picks
+    # other kernels per CPU), so 1e-5; a wrong recording's rows differ by far more
+    assert_frame_equal(frames[3], frames[1000], check_exact=method == "exact", abs_tol=1e-5)
     assert R.read_provenance(tmp_path / "b3.parquet")["runs"][0]["recordings"] == 10
 
 
