@@ -26,8 +26,9 @@ same batched filter as a per-θ one.
 
 A bank records which kind each network is in its ``architecture`` (``drqn_model``,
 ``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
-``theta_features`` (C), and with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
-(the layers; absent: none); :func:`check_architecture` checks them on load.
+``theta_features`` (C), with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
+(the layers; absent: none), and with dueling heads ``drqn_dueling`` (true; absent: one q head);
+:func:`check_architecture` checks them on load.
 """
 
 from __future__ import annotations
@@ -256,26 +257,39 @@ class SharedDRQN(_Conditioned):
     shared = True
 
     def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
-                 theta_weights: str | tuple[str, ...] = ()):
+                 theta_weights: str | tuple[str, ...] = (), dueling: bool = False):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed)
         c = features.shape[1]
-        self.n_cells, self.head_hidden = n_cells, head_hidden
+        self.n_cells, self.head_hidden, self.dueling = n_cells, head_hidden, bool(dueling)
         self.theta_weights = tw = theta_layers("drqn", theta_weights)
         self.lstm = _lstm(c, n_cells, hidden, g, tw)
         self.fc = SharedLinear(c, hidden, head_hidden, g, "fc" in tw)
         self.q = SharedLinear(c, head_hidden, N_ACTIONS, g, "q" in tw)
+        # dueling heads (Wang et al. 2016): Q = V + A - mean_a A, ``q`` the advantages A and ``v`` the value
+        self.v = SharedLinear(c, head_hidden, 1, g, "q" in tw) if self.dueling else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
         """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state)."""
         self._check(z)
         h, state = self.lstm(z, self.features, state)
-        return self.q(torch.relu(self.fc(h, self.features)), self.features), state
+        x = torch.relu(self.fc(h, self.features))
+        q = self.q(x, self.features)
+        if self.v is not None:
+            q = self.v(x, self.features) + (q - q.mean(-1, keepdim=True))
+        return q, state
 
     def as_members(self) -> DRQN:
-        """The per-θ :class:`~inference.models.DRQN` ensemble computing the same Q (eval mode, no grad)."""
+        """The per-θ :class:`~inference.models.DRQN` ensemble computing the same Q (eval mode, no grad): the
+        dueling heads' V + A - mean A is affine in the hidden layer, so it folds into one q layer per θ."""
         out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden)
-        out.load_state_dict(self._member_dict({"lstm": self.lstm, "fc": self.fc, "q": self.q}))
+        state = self._member_dict({"lstm": self.lstm, "fc": self.fc, "q": self.q})
+        if self.v is not None:
+            v = self.v.member_state(self.features)
+            for k in ("weight", "bias"):
+                a = state[f"q.{k}"]
+                state[f"q.{k}"] = v[k] + (a - a.mean(-1, keepdim=True))
+        out.load_state_dict(state)
         return out.eval().requires_grad_(False)
 
 
@@ -377,6 +391,10 @@ def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, 
             if not ok:
                 raise error(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected a non-empty list of distinct layers "
                             f"of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
+    if "drqn_dueling" in architecture and (architecture["drqn_dueling"] is not True
+                                           or model_kinds(architecture)[0] != "shared"):
+        raise error(f"{meta_path}: field 'architecture.drqn_dueling' is {architecture['drqn_dueling']!r}, expected true "
+                    "with a shared drqn (absent: one q head)")
     if "shared" in model_kinds(architecture):
         expected = int(sum(scenario.radices))
         value = architecture.get("theta_features")
@@ -398,7 +416,7 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
         features = theta_features(scenario)
         if drqn_kind == "shared":
             drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
-                              theta_weights=a.get("drqn_theta_weights", ()))
+                              theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False))
         if predictor_kind == "shared":
             tw = a.get("predictor_theta_weights", ())
             predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed,

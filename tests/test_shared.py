@@ -83,6 +83,43 @@ def test_shared_models_match_a_per_theta_reference_and_their_member_form(tiny):
         drqn(z[:3])
 
 
+@pytest.mark.parametrize("theta_weights", ["", "lstm_input+fc+q"])
+def test_dueling_drqn_is_v_plus_centred_advantages_and_folds_into_members(tiny, theta_weights):
+    """A dueling shared DRQN's Q is V + A - mean_a A of its two heads, and its per-θ member form (one q
+    layer per θ, what a loaded bank serves) gives the same Q; without the mean's centring the fold
+    would differ, so the check can fail."""
+    f = theta_features(tiny)
+    drqn = SharedDRQN(f, 7, hidden=8, head_hidden=6, seed=3, theta_weights=theta_weights, dueling=True)
+    with torch.no_grad():
+        for p in drqn.parameters():
+            p.add_(torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())) * 0.2)
+        z = torch.randint(0, 7, (tiny.n_theta, 2, 5), generator=torch.Generator().manual_seed(0))
+        q, _ = drqn(z)
+        h, _ = drqn.lstm(z, f)
+        x = torch.relu(drqn.fc(h, f))
+        adv = drqn.q(x, f)
+        assert torch.allclose(q, drqn.v(x, f) + adv - adv.mean(-1, keepdim=True), atol=1e-6)
+        assert not torch.allclose(q, drqn.v(x, f) + adv, atol=1e-3)
+        assert torch.allclose(drqn.as_members()(z)[0], q, atol=1e-5)
+
+
+def test_dueling_shared_bank_records_and_loads_its_heads(tiny, tmp_path):
+    """The quick preset with a dueling shared DRQN writes ``drqn_dueling`` into the bank's architecture
+    and loads back into the same Q; a dueling record on a bank without one is refused."""
+    overrides = networks("shared")
+    overrides["drqn"] |= {"dueling": True, "iterations": 3, "extra_rounds": 0}
+    overrides["predictor"] |= {"steps": 2, "episodes": 4}
+    config = preset("quick", seed=1, blind={"steps": 2, "episodes": 4}, schedule={"eval_episodes": 2}, **overrides)
+    out = train(tiny, tmp_path / "bank", config, progress=False)
+    meta = json.loads((out / META_FILE).read_text())
+    assert meta["architecture"]["drqn_dueling"] is True and meta["train_config"]["drqn"]["dueling"] is True
+    bank = load_bank(out, tiny)
+    assert bank.meta["architecture"]["drqn_dueling"] is True
+    broken = bank_with_architecture_field(out, tmp_path / "broken", "drqn_dueling", "yes")
+    with pytest.raises(BankError, match="bank.json: field 'architecture.drqn_dueling'"):
+        load_bank(broken, tiny)
+
+
 def test_shared_parameters_do_not_grow_with_theta(tiny, rescue):
     """A shared DRQN for 6 and for 32 configurations of the same widths differs only in the size of
     c_θ's maps (the cells' options), not by a factor of Θ."""

@@ -38,6 +38,11 @@ class DRQNConfig:
     theta_weights: str = ""
     """layers of a shared DRQN whose weights θ enters (W_θ = W + Σ_f c_θf W_f, :mod:`inference.shared`),
     +-joined among lstm_input, lstm_recurrent, fc and q; "" none (θ in the biases only)"""
+    dueling: bool = True
+    """a shared DRQN's head as dueling streams (Wang et al. 2016), Q = V + A - mean_a A, folded into one q
+    layer per θ when served. What any action's return teaches moves V, so an action seldom tried keeps a
+    Q near its state's value instead of its initial one: on ``hundred`` the single head's gap between the
+    best and second-best Q was 2.7x the planner's (1.42 against 0.53), with dueling heads 2.1x (1.14)"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -92,10 +97,12 @@ class DRQNConfig:
     """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
-    eps_start: float = 0.3
+    eps_start: float = 0.5
     """ε of ε-greedy exploration at the start"""
-    eps_end: float = 0.05
-    """ε after the decay"""
+    eps_end: float = 0.2
+    """ε after the decay (0.2 rather than a near-greedy 0.05: the behaviour model needs the Q of every action,
+    not only the greedy one's; on ``hundred`` 0.3 → 0.05 left the best-vs-second gap at 1.42, 0.5 → 0.2 at 0.89,
+    the planner's being 0.53)"""
     eps_decay_frac: float = 0.5
     """fraction of the iterations over which ε decays linearly"""
 
@@ -298,7 +305,8 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             "hidden": d.shared_hidden if d.model == "shared" else d.hidden,
             "head_hidden": config.head_hidden,
             "predictor_hidden": p.shared_hidden if p.model == "shared" else p.hidden,
-            **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights)}
+            **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights),
+            **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {})}
 
 
 def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
