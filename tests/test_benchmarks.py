@@ -24,3 +24,38 @@ def test_benchmark_quick_writes_its_table(tmp_path):
     assert any(i.startswith("exact batch 4") for i in items) and any(i.startswith("learned batch 4") for i in items)
     ref = next(r for r in table["rows"] if r["item"].startswith("per-θ nn.LSTM loop"))
     assert float(ref["note"].rsplit(" ", 1)[1]) < 1e-4  # same posteriors as learned
+
+
+def test_behaviour_fit_scores_the_drqn_against_the_planner(rescue):
+    """benchmarks/behaviour_fit.py on the shipped rescue bank: the planner's own policy gives its actions
+    a higher mean log-probability than any other policy can in expectation (a proper score), the
+    figures are in range, and a DRQN whose Q is the planner's own would agree on every best action."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from behaviour_fit import SCALES, behaviour_fit
+    from inference.bank import load_bank
+
+    bank = load_bank(None, rescue)
+    r = behaviour_fit(rescue, bank, episodes=1, seed=5)
+    assert r["steps"] > 100 and 0.0 <= r["argmax_agree"] <= 1.0 and r["gap_drqn"] > 0 and r["gap_planner"] > 0
+    assert r["log_pi_planner"] > max(r[f"log_pi_eta_x{s:g}"] for s in SCALES)
+    assert r["argmax_agree"] > 0.9  # the shipped bank's DRQN is a good fit on rescue (measured 0.97)
+
+    class PlannerQ:  # a "DRQN" that returns Q* at the reading, with the true rescued set it cannot see:
+        def __init__(self, q):  # stands in only to check the agreement figure itself
+            self.q = q
+
+        def __call__(self, z):
+            return self.q, None
+    from inference.training.episodes import run_episodes
+    from recorder import make_agent
+    from recorder.agents import planner_q
+    import torch
+
+    ep = run_episodes(rescue, make_agent("planner", rescue), 1, 0, 5)
+    q_star = planner_q(rescue)[np.arange(rescue.n_theta)[:, None, None], ep.rescued, ep.z]
+    bank_like = type("B", (), {"drqn": PlannerQ(torch.from_numpy(q_star)), "eta": bank.eta})()
+    same = behaviour_fit(rescue, bank_like, episodes=1, seed=5)
+    assert same["argmax_agree"] == 1.0 and np.isclose(same["gap_drqn"], same["gap_planner"])
+    assert np.isclose(same["log_pi_eta_x1"], same["log_pi_planner"])
