@@ -149,11 +149,14 @@ class ExactMethod:
         for b in (1 << np.arange(len(world.sites_rc))):
             rescue = np.where(bits == b, keep, False) * o
             self._rescue.append((masks ^ b, rescue.any(axis=(1, 2, 3)), rescue.astype(dt)))
+        self._near_site = np.zeros(n_free, dtype=bool)  # [Z] readings whose window holds some injury site
+        for _, near, _ in self._rescue:
+            self._near_site |= near
         start_obs = obs[:, world.start, :].T[:, None, :] * (window == world.start)[:, :, None]  # [Z, K, Θ]
         self._start_obs = np.ascontiguousarray(start_obs, dtype=dt)
-        # the behaviour model in the messages' precision for action_probs, [Z, Θ, A, M]: einsum's sum over a
-        # contiguous M runs ~2x faster than over M in [Z, Θ, M, A]
-        self._pi_dt = np.ascontiguousarray(self._pi.transpose(0, 1, 3, 2), dtype=dt)
+        # the behaviour model in the messages' precision for action_probs, [Z, A, M, Θ]: with Θ innermost
+        # einsum's sum over M runs 32 wide (~1.8x faster than over a contiguous M in [Z, Θ, A, M])
+        self._pi_dt = np.ascontiguousarray(self._pi.transpose(0, 3, 2, 1), dtype=dt)
         self._ones = np.ones(n_masks, dtype=dt)
         self._live_dt = self._live.astype(dt)
 
@@ -166,13 +169,17 @@ class ExactMethod:
 
     def _normalise(self, alpha: np.ndarray, z: np.ndarray) -> tuple[ExactState, np.ndarray]:
         """Normalise in place per (recording, θ); the normalisers' logs [R, Θ] come back in float64."""
+        r, k, n_theta, n_masks = alpha.shape
         mass = alpha.sum(axis=1)  # [R, Θ, M]
         c = mass @ self._ones  # [R, Θ]
         with np.errstate(divide="ignore"):
-            inv = 1.0 / np.where(c > 0, c, np.inf)
-            alpha *= inv[:, None, :, None]
-            mass *= inv[:, :, None]
+            # 1 / c repeated over M, so that the products run over contiguous Θ·M rows, not 4 at a time
+            inv = np.repeat(1.0 / np.where(c > 0, c, np.inf), n_masks, axis=1)  # [R, Θ·M]
             ll = np.log(c, dtype=np.float64)  # [R, Θ]
+        flat = alpha.reshape(r, k, n_theta * n_masks)
+        flat *= inv[:, None]
+        flat = mass.reshape(r, n_theta * n_masks)
+        flat *= inv
         return ExactState(alpha, z, mass), ll
 
     def _terminal(self, state: ExactState) -> np.ndarray:
@@ -191,6 +198,8 @@ class ExactMethod:
         exits = (slot * (k * _N_EXITS))[:, None] + self._pair[z * self._n[2] + z_next]
         alpha = np.empty_like(state.alpha)
         tm = n_theta * n_masks
+        # the chunks holding a recording whose next window has an injury site: the others skip the rescue
+        rescuing = set((np.flatnonzero(self._near_site[z_next]) // _CHUNK).tolist())
         for lo in range(0, r, _CHUNK):  # chunks of recordings whose arrays stay in cache
             rows = slice(lo, lo + _CHUNK)
             ex = exits[rows]
@@ -201,6 +210,8 @@ class ExactMethod:
             # (I) O(z_{k+1} | p') and rescue
             zn = z_next[rows]
             out = np.multiply(pre, self._gain[zn], out=alpha[rows])
+            if lo // _CHUNK not in rescuing:
+                continue
             for flip, near, rescue in self._rescue:
                 i = np.flatnonzero(near[zn])
                 if len(i):
@@ -214,9 +225,15 @@ class ExactMethod:
 
     def action_probs(self, state: ExactState) -> np.ndarray:
         w = self._live_mass(state)  # [R, Θ, M] the paths that have not ended
-        tot = w @ self._ones
-        w = np.where(tot[..., None] > 0, w / np.where(tot > 0, tot, 1.0)[..., None], w.dtype.type(1.0 / w.shape[2]))
-        return np.einsum("rtm,rtam->rta", w, self._pi_dt[state.z])
+        tot = w @ self._ones  # [R, Θ]
+        gone = tot <= 0
+        if gone.any():  # no path left under θ: the rescued sets count alike
+            w[gone] = 1.0 / w.shape[2]
+            tot[gone] = 1.0
+        # Σ_m w π over [R, A, M, Θ]: einsum's inner loops then run over Θ, not over the 4 masks
+        act = np.einsum("ramt,rmt->rat", self._pi_dt[state.z], np.ascontiguousarray(w.transpose(0, 2, 1)))
+        act /= tot[:, None, :]
+        return act.transpose(0, 2, 1)  # [R, Θ, A]
 
     def end(self, state: ExactState, terminated: np.ndarray) -> np.ndarray:
         p_term = self._terminal(state).astype(np.float64)  # [R, Θ]
