@@ -248,53 +248,68 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
         if use_actions:
             acts[i, : ep.n_steps] = ep.actions
     ended = np.array([ep.end_reason for ep in eps], dtype=object)
+    known = np.isin(ended, (topics.TERMINATED, topics.TRUNCATED))  # [n] recordings whose end is informative
+    terminated = ended == topics.TERMINATED
 
-    # step-major, so each step writes one contiguous block of its live prefix; rows past a recording's
-    # end are never written nor read
-    logpost = np.empty((t_max + 1, n, n_theta))
-    log_evidence = np.empty((t_max + 1, n))
+    # step-major, so each step writes one contiguous block of its live prefix; rows past a recording's end
+    # are zero (cum) or never read (act_theta). The log posterior, the log evidence and the check that some θ
+    # explains each step are computed once for the block from ``cum``, not step by step.
+    cum = np.zeros((t_max + 1, n, n_theta))  # log P(θ) + log P(Z_0:k | θ)
     act_theta = np.empty((t_max + 1, n, n_theta, 4))
 
-    belief = _apply_end(Belief.start(method, log_prior, z[:, 0]), lengths == 0, ended)
-    _store(0, slice(0, n), belief, logpost, log_evidence, act_theta, eps)
+    belief = _apply_end(Belief.start(method, log_prior, z[:, 0]), lengths == 0, known, terminated)
+    cum[0] = belief.cum
+    act_theta[0] = belief.action_probs()
     for k in range(1, t_max + 1):
         live = int((lengths >= k).sum())
         if live < belief.cum.shape[0]:
             belief = belief.select(slice(0, live))
         belief = belief.step(z[:live, k], acts[:live, k - 1] if use_actions else None)
-        belief = _apply_end(belief, lengths[:live] == k, ended[:live])
-        _store(k, slice(0, live), belief, logpost, log_evidence, act_theta, eps)
+        belief = _apply_end(belief, lengths[:live] == k, known[:live], terminated[:live])
+        cum[k, :live] = belief.cum
+        act_theta[k, :live] = belief.action_probs()
 
+    _check_possible(cum, lengths, eps)
+    log_evidence, logpost = _log_evidence_and_posterior(cum)
+    posterior = np.exp(logpost)  # [T+1, n, Θ]
     traces = []
     for i, ep in enumerate(eps):
         t = ep.n_steps + 1
-        post = np.exp(logpost[:t, i])
+        post = np.ascontiguousarray(posterior[:t, i])
         act = np.ascontiguousarray(act_theta[:t, i])  # [T+1, Θ, A]
         traces.append(Trace(ep, method.name, post, log_evidence[:t, i].copy(), np.einsum("kt,kta->ka", post, act), act,
                             cells))
     return traces
 
 
-def _apply_end(belief: Belief, ends_now: np.ndarray, reasons: np.ndarray) -> Belief:
+def _apply_end(belief: Belief, ends_now: np.ndarray, known: np.ndarray, terminated: np.ndarray) -> Belief:
     """Condition the recordings that end at this step on how they ended (``terminated`` or the
-    horizon); a cut-off or interrupted recording says nothing about its end."""
-    known = ends_now & np.isin(reasons, (topics.TERMINATED, topics.TRUNCATED))
+    horizon); a cut-off or interrupted recording (not ``known``) says nothing about its end."""
+    known = ends_now & known
     if not known.any():
         return belief
-    return belief.end(reasons == topics.TERMINATED, known)
+    return belief.end(terminated, known)
 
 
-def _store(k, rows, belief: Belief, logpost, log_evidence, act_theta, eps) -> None:
-    possible = belief.possible()
-    if not possible.all():
-        i = int(np.flatnonzero(~possible)[0])
+def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps) -> None:
+    """A :class:`RecordingError` naming the first step (and, at it, the first recording) at which no
+    configuration explains a recording: ``cum`` [T+1, n, Θ] all -inf there."""
+    impossible = ~np.isfinite(cum).any(axis=2) & (np.arange(cum.shape[0])[:, None] <= lengths[None, :])  # [T+1, n]
+    if impossible.any():
+        k, i = np.unravel_index(int(np.argmax(impossible)), impossible.shape)
         ep = eps[i]
         r, c = ep.observations[k]
         raise RecordingError(f"{ep.path}: step {k}: observation ({r}, {c}) is impossible under every configuration "
                              f"of {ep.scenario.name!r} given the steps before it")
-    logpost[k, rows] = belief.log_posterior()
-    log_evidence[k, rows] = belief.log_evidence()
-    act_theta[k, rows] = belief.action_probs()
+
+
+def _log_evidence_and_posterior(cum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """log P(Z_0:k) = logsumexp_θ ``cum`` [...] and the log posterior ``cum`` - log P(Z_0:k) [..., Θ], one
+    logsumexp for both (the operations of :meth:`Belief.log_evidence` and :func:`log_normalise`, so the same
+    bits, where some θ is possible)."""
+    m = cum.max(axis=-1, keepdims=True)
+    lse = m + np.log(np.exp(cum - m).sum(axis=-1, keepdims=True))
+    return lse[..., 0], cum - lse
 
 
 class OnlineFilter:
