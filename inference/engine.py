@@ -166,8 +166,12 @@ class Belief:
     def end(self, terminated: np.ndarray, known: np.ndarray | None = None) -> Belief:
         """Condition on how each episode ended (``terminated`` [R]: terminal state, else the horizon);
         rows outside ``known`` [R] (when given) are left as they are."""
-        ll = self.method.end(self.state, terminated)
-        return Belief(self.method, self.state, self.cum + (ll if known is None else np.where(known[:, None], ll, 0.0)))
+        if known is None:
+            return Belief(self.method, self.state, self.cum + self.method.end(self.state, terminated))
+        rows = np.flatnonzero(known)  # only these: in a batch a few recordings end at each step
+        cum = self.cum.copy()
+        cum[rows] += self.method.end(self.method.select(self.state, rows), terminated[rows])
+        return Belief(self.method, self.state, cum)
 
     def select(self, rows: np.ndarray | slice) -> Belief:
         return Belief(self.method, self.method.select(self.state, rows), self.cum[rows])
@@ -255,11 +259,12 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
     # are zero (cum) or never read (act_theta). The log posterior, the log evidence and the check that some θ
     # explains each step are computed once for the block from ``cum``, not step by step.
     cum = np.zeros((t_max + 1, n, n_theta))  # log P(θ) + log P(Z_0:k | θ)
-    act_theta = np.empty((t_max + 1, n, n_theta, 4))
 
     belief = _apply_end(Belief.start(method, log_prior, z[:, 0]), lengths == 0, known, terminated)
     cum[0] = belief.cum
-    act_theta[0] = belief.action_probs()
+    act = belief.action_probs()
+    act_theta = np.empty((t_max + 1, n, n_theta, 4), dtype=act.dtype)  # the method's precision (exact: float32)
+    act_theta[0] = act
     for k in range(1, t_max + 1):
         live = int((lengths >= k).sum())
         if live < belief.cum.shape[0]:
@@ -276,7 +281,7 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
     for i, ep in enumerate(eps):
         t = ep.n_steps + 1
         post = np.ascontiguousarray(posterior[:t, i])
-        act = np.ascontiguousarray(act_theta[:t, i])  # [T+1, Θ, A]
+        act = np.array(act_theta[:t, i], dtype=np.float64)  # [T+1, Θ, A]
         traces.append(Trace(ep, method.name, post, log_evidence[:t, i].copy(), np.einsum("kt,kta->ka", post, act), act,
                             cells))
     return traces
