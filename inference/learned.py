@@ -47,6 +47,7 @@ class LearnedState:
     base: torch.Tensor  # [Θ, D, R] fc(summary)
     end_logit: torch.Tensor  # [Θ, R] logit of P(the episode ends at step k | Z_0:k)
     q: torch.Tensor | None  # [Θ, A, R]
+    log_pi: np.ndarray | None = None  # [Θ, R, A] float64: log π_θ(a | h_k) of ``q`` (eq. 8), once per step
 
 
 def _t(x: torch.Tensor) -> torch.Tensor:
@@ -75,6 +76,7 @@ class _Cell:
         self.table3 = self.table.view(n_theta, n_free, 4 * hd)  # [Θ, F, 4H], the same memory
         self.row0 = (torch.arange(n_theta) * n_free)[:, None]  # [Θ, 1]
         self.w_h = lstm.w_h.detach()[..., order].contiguous()  # [Θ, H, 4H]
+        self.table3_np, self.w_h_np = self.table3.numpy(), self.w_h.numpy()  # the same memory
         self.hidden = hd
 
     def __call__(self, z: torch.Tensor, state: LSTMState | None) -> LSTMState:
@@ -85,11 +87,57 @@ class _Cell:
             g = self.table.index_select(0, (self.row0 + z).reshape(-1)).view(self.row0.shape[0], len(z), 4 * hd)
         if state is not None:
             g = g.baddbmm_(state[0], self.w_h)
+        return self._gates(g, state)
+
+    def one(self, z: int, state: LSTMState | None) -> LSTMState:
+        """The step of one recording at input ``z``: the recurrence's product by numpy's matmul (see
+        :class:`_OneLayout`), plus the table's row; the gates as in :meth:`__call__`."""
+        if state is None:
+            return self._gates(self.table3[:, z: z + 1], None)  # [Θ, 1, 4H], a view: read, never written
+        g = np.matmul(state[0].numpy(), self.w_h_np)  # [Θ, 1, 4H]
+        g += self.table3_np[:, z: z + 1]
+        return self._gates(torch.from_numpy(g), state)
+
+    def _gates(self, g: torch.Tensor, state: LSTMState | None) -> LSTMState:
+        hd = self.hidden
         s = torch.sigmoid(g[..., : 3 * hd])
         c = torch.tanh(g[..., 3 * hd:]).mul_(s[..., :hd])
         if state is not None:
             c = c.addcmul_(s[..., hd: 2 * hd], state[1])
         return torch.tanh(c).mul_(s[..., 2 * hd:]), c
+
+
+def _logsumexp(x: np.ndarray) -> np.ndarray:
+    """log Σ exp over the last axis of finite ``x`` (a new array)."""
+    top = x.max(axis=-1, keepdims=True)
+    total = np.exp(x - top).sum(axis=-1)
+    return np.log(total, out=total) + top[..., 0]
+
+
+class _OneLayout:
+    """The heads' weights for one recording, as the bank's modules hold them ([Θ, in, out], biases
+    [Θ, 1, out]), as numpy arrays: the state multiplies each matrix as one row ([Θ, 1, in] @ [Θ, in,
+    out]) with numpy's matmul. At one recording torch's ``baddbmm`` (MKL) took ~2x numpy's time on
+    these shapes, and the batched layout ([Θ, out, in] @ [Θ, in, R]) ~6x."""
+
+    def __init__(self, pred, drqn):
+        w = lambda t: t.detach().contiguous().numpy()  # noqa: E731
+        self.head_w = np.concatenate([w(pred.fc.weight), w(pred.end_fc.weight)], axis=2)  # [Θ, H, 2D]
+        self.head_b = np.concatenate([w(pred.fc.bias), w(pred.end_fc.bias)], axis=2)  # [Θ, 1, 2D]
+        self.end_w, self.end_b = w(pred.end.weight), w(pred.end.bias)  # [Θ, D, 1], [Θ, 1, 1]
+        self.emb = w(pred.action_embedding[:, :N_ACTIONS])  # [Θ, A, D]
+        self.cat_w, self.cat_b = w(pred.categorical.weight), w(pred.categorical.bias)  # [Θ, D, F], [Θ, 1, F]
+        self.mean_w, self.mean_b = w(pred.mean.weight), w(pred.mean.bias)  # [Θ, D, 2], [Θ, 1, 2]
+        if drqn is not None:
+            self.q_fc_w, self.q_fc_b = w(drqn.fc.weight), w(drqn.fc.bias)  # [Θ, H, D], [Θ, 1, D]
+            self.q_out_w, self.q_out_b = w(drqn.q.weight), w(drqn.q.bias)  # [Θ, D, A], [Θ, 1, A]
+
+    @staticmethod
+    def affine(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """x [Θ, N, in] @ w [Θ, in, out] + b [Θ, 1, out], a new array."""
+        y = np.matmul(x, w)
+        y += b
+        return y
 
 
 PREDICTORS = ("policy", "blind")  # trained on trajectories of π_θ, or of the θ-blind explorer
@@ -118,6 +166,7 @@ class LearnedMethod:
         self._rc = torch.from_numpy(scenario.world.cells_rc).float()  # [F, 2]
         self._drqn = None if behaviour == "uniform" else bank.drqn  # None: π_θ uniform
         self._pred = bank.predictor if predictor == "policy" else bank.blind
+        self._log_uniform = -float(np.log(N_ACTIONS))
         self._build()
 
     @property
@@ -142,6 +191,7 @@ class LearnedMethod:
                 self._q_cell = _Cell(self._drqn.lstm)
                 self._q_fc = (_t(self._drqn.fc.weight), _t(self._drqn.fc.bias))
                 self._q_out = (_t(self._drqn.q.weight), _t(self._drqn.q.bias))  # [Θ, A, D]
+            self._one = _OneLayout(pred, self._drqn)
 
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
         """Both LSTMs one observation on, and the parts of the heads that do not depend on z_{k+1}."""
@@ -155,7 +205,49 @@ class LearnedMethod:
         q_state = self._q_cell(zt, None if state is None else state.q_state)
         hq = torch.baddbmm(self._q_fc[1], self._q_fc[0], q_state[0].transpose(1, 2)).relu_()
         q = torch.baddbmm(self._q_out[1], self._q_out[0], hq)  # [Θ, A, R]
-        return LearnedState(q_state, p_state, base, end_logit, q)
+        log_pi = log_boltzmann(q.double().numpy().transpose(0, 2, 1), self.eta)  # eq. 8's one home, [Θ, R, A]
+        return LearnedState(q_state, p_state, base, end_logit, q, log_pi)
+
+    def _advance_one(self, state: LearnedState | None, z: int) -> LearnedState:
+        """:meth:`_advance` of one recording (the live view's step), the products as rows by numpy's
+        matmul (:class:`_OneLayout`); the state's tensors are views of what the products wrote. The
+        products sum in another order than the batched ``baddbmm`` (float32 rounding)."""
+        one, affine = self._one, _OneLayout.affine
+        p_state = self._p_cell.one(z, None if state is None else state.p_state)
+        y = affine(p_state[0].numpy(), one.head_w, one.head_b)  # [Θ, 1, 2D]: fc and end_fc together
+        end_logit = affine(np.maximum(y[..., self._d:], 0), one.end_w, one.end_b)[..., 0]  # [Θ, 1]
+        base = torch.from_numpy(y[..., : self._d]).transpose(1, 2)  # [Θ, D, 1]
+        if self._drqn is None:
+            return LearnedState(None, p_state, base, torch.from_numpy(end_logit), None)
+        q_state = self._q_cell.one(z, None if state is None else state.q_state)
+        hq = affine(q_state[0].numpy(), one.q_fc_w, one.q_fc_b)  # [Θ, 1, D]
+        q = affine(np.maximum(hq, 0, out=hq), one.q_out_w, one.q_out_b)  # [Θ, 1, A]
+        log_pi = log_boltzmann(q.astype(np.float64), self.eta)  # [Θ, 1, A]
+        return LearnedState(q_state, p_state, base, torch.from_numpy(end_logit), torch.from_numpy(q).transpose(1, 2), log_pi)
+
+    def _log_pred_one(self, base: torch.Tensor, z: int) -> np.ndarray:
+        """:meth:`_log_pred` of one recording [Θ, A] in numpy, the heads' products as rows (:class:`_OneLayout`)."""
+        one = self._one
+        x = base.numpy().transpose(0, 2, 1) + one.emb  # [Θ, A, D]
+        x = np.maximum(x, 0, out=x)
+        if self.likelihood == "categorical":
+            logits = _OneLayout.affine(x, one.cat_w, one.cat_b)  # [Θ, A, F]
+            return logits[..., z] - _logsumexp(logits)
+        mean = _OneLayout.affine(x, one.mean_w, one.mean_b)  # [Θ, A, 2]
+        dist = torch.linalg.vector_norm(torch.from_numpy(mean) - self._rc[z], dim=2)  # [Θ, A]
+        return torch.log_softmax(-self.xi * dist, dim=1).numpy()  # eq. (12): normalised over actions
+
+    def _step_one(self, state: LearnedState, z: int, action: int | None) -> np.ndarray:
+        """log P(z_{k+1} (, a_k) | Z_0:k, θ) [1, Θ] of one recording: :meth:`step`'s terms, float32, in
+        numpy (torch's per-call cost is most of the time on arrays of Θ × A)."""
+        log_pred = self._log_pred_one(state.base, z)  # (I) [Θ, A]
+        if state.log_pi is None:
+            joint = log_pred + np.float32(self._log_uniform)
+        else:  # (II) eq. (8)-(9), in float32 as in step
+            joint = log_pred + state.log_pi[:, 0].astype(np.float32)
+        ll = _logsumexp(joint) if action is None else joint[:, action]
+        ll -= np.logaddexp(np.float32(0), state.end_logit.numpy()[:, 0])  # log σ(-end logit): not ended at k
+        return ll.astype(np.float64)[None]
 
     def _log_pred(self, base: torch.Tensor, z: np.ndarray) -> torch.Tensor:
         """log ϑ_θ(z | Z_0:k, a) [Θ, A, R] for the 4 actions, from the heads' first layer ``base`` [Θ, D, R]."""
@@ -174,7 +266,7 @@ class LearnedMethod:
 
     def start(self, z0: np.ndarray) -> tuple[LearnedState, np.ndarray]:
         with torch.inference_mode(), flush_denormal():
-            state = self._advance(None, z0)
+            state = self._advance_one(None, int(z0[0])) if len(z0) == 1 else self._advance(None, z0)
             if self.likelihood == "categorical":  # log P(z_0 | θ) from the summary before any observation
                 logits, _ = self._pred.heads(self._pred.initial_summary(len(z0)))  # [Θ, R, 1, A+1, F]
                 logp = torch.log_softmax(logits[:, :, 0, NO_ACTION], dim=-1)  # [Θ, R, F]
@@ -185,9 +277,14 @@ class LearnedMethod:
         return state, ll.T.double().numpy()
 
     def step(self, state: LearnedState, z_next: np.ndarray, action: np.ndarray | None) -> tuple[LearnedState, np.ndarray]:
+        if len(z_next) == 1:  # one recording (a live session): products as rows, fewer calls
+            z = int(z_next[0])
+            with torch.inference_mode(), flush_denormal():
+                ll = self._step_one(state, z, None if action is None else int(action[0]))
+                return self._advance_one(state, z), ll
         with torch.inference_mode(), flush_denormal():
             log_pred = self._log_pred(state.base, z_next)  # (I) [Θ, R, A]
-            log_pi = self._log_behaviour(state.q, log_pred)  # (II) eq. (8)-(9)
+            log_pi = self._log_behaviour(state.log_pi, log_pred)  # (II) eq. (8)-(9)
             joint = log_pred + log_pi  # [Θ, A, R]
             if action is None:
                 ll = torch.logsumexp(joint, dim=1)  # eq. (13): the unobserved action marginalised
@@ -198,17 +295,16 @@ class LearnedMethod:
             new_state = self._advance(state, z_next)
         return new_state, ll.T.double().numpy()
 
-    def _log_behaviour(self, q: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
-        """log π_θ(a | h_k) [Θ, A, R]: the Boltzmann policy over the DRQN's Q, or uniform (shaped ``like``)."""
-        if q is None:
-            return torch.full_like(like, -float(np.log(N_ACTIONS)))
-        log_pi = log_boltzmann(q.double().numpy().transpose(0, 2, 1), self.eta)  # eq. 8's one home, [Θ, R, A]
+    def _log_behaviour(self, log_pi: np.ndarray | None, like: torch.Tensor) -> torch.Tensor:
+        """log π_θ(a | h_k) [Θ, A, R] float32 from the state's ``log_pi`` [Θ, R, A], or uniform (shaped ``like``)."""
+        if log_pi is None:
+            return torch.full_like(like, self._log_uniform)
         return torch.from_numpy(np.ascontiguousarray(log_pi.transpose(0, 2, 1))).float()
 
     def action_probs(self, state: LearnedState) -> np.ndarray:
-        if state.q is None:
+        if state.log_pi is None:
             return np.full((state.base.shape[2], self.scenario.n_theta, N_ACTIONS), 1.0 / N_ACTIONS)
-        return boltzmann(state.q.double().numpy().transpose(2, 0, 1), self.eta)  # [R, Θ, A]
+        return np.exp(state.log_pi).transpose(1, 0, 2)  # [R, Θ, A]: softmax(η Q), eq. (8)
 
     def end(self, state: LearnedState, terminated: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
@@ -222,7 +318,7 @@ class LearnedMethod:
         last = lambda t: None if t is None else t[..., rows]  # noqa: E731
         q_state = None if state.q_state is None else (sel(state.q_state[0]), sel(state.q_state[1]))
         return LearnedState(q_state, (sel(state.p_state[0]), sel(state.p_state[1])), last(state.base),
-                            last(state.end_logit), last(state.q))
+                            last(state.end_logit), last(state.q), None if state.log_pi is None else state.log_pi[:, rows])
 
 
 def make_learned(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None,

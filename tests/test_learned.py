@@ -14,7 +14,7 @@ from inference.bank import META_FILE, WEIGHTS_FILE, BankError, load_bank
 from inference.methods import make_method
 from inference.models import DRQN, NO_ACTION, Predictor, take_members
 from inference.training import demonstrations, networks, preset, train
-from recorder import make_agent, parse_scenario, read, record
+from recorder import make_agent, parse_scenario, read, record, topics
 from recorder.agents import boltzmann
 
 from conftest import TINY, assert_matches_reference
@@ -532,3 +532,28 @@ def test_lstm_recurrence_matches_autograd_of_the_plain_loop():
     with torch.no_grad():  # without gradients: the same outputs, nothing kept for a backward pass
         out, (h, c) = lstm_recurrence(*inputs)
     assert torch.allclose(out, got[0][0], atol=1e-12) and torch.allclose(c, got[0][2], atol=1e-12)
+
+
+@pytest.mark.parametrize("name, options", [("learned", {}), ("learned", {"likelihood": "paper"}), ("trajectory", {})])
+@pytest.mark.parametrize("use_actions", [False, True])
+def test_online_step_equals_batched_replay(rescue, rescue_recordings, name, options, use_actions):
+    """The one-recording step a live session takes (products as rows, numpy) gives, at every step, the
+    posterior, log evidence and per-θ action predictions of the batched replay of the same recording
+    (replayed beside a copy of itself, so the batched step runs throughout) to float32 rounding
+    (measured: posteriors 2.5e-6, log evidence 3.4e-7 relative, action predictions 1.2e-5)."""
+    from inference import OnlineFilter
+
+    method = make_method(name, rescue, eta=rescue.eta, **options)
+    for path in rescue_recordings[:6]:
+        ep = read(path)
+        batched = run_batch(method, [ep, ep], use_actions=use_actions)[0]
+        online = OnlineFilter(method)
+        for k, z in enumerate(ep.observations):
+            action = int(ep.actions[k - 1]) if use_actions and k else None
+            post = online.update(tuple(z), action)
+            if k == ep.n_steps:  # the replay conditions its last step on how the episode ended
+                post = online.finish(ep.end_reason == topics.TERMINATED)
+            assert np.allclose(post.posterior, batched.posterior[k], rtol=0, atol=5e-5), (path.name, k)
+            assert np.allclose(online._belief.log_evidence(), batched.log_evidence[k], rtol=1e-5, atol=0)
+            assert np.allclose(online._belief.action_probs()[0], batched.theta_action_probs[k], rtol=0, atol=1e-4)
+        assert online.k == ep.n_steps
