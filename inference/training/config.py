@@ -38,11 +38,12 @@ class DRQNConfig:
     theta_weights: str = ""
     """layers of a shared DRQN whose weights θ enters (W_θ = W + Σ_f c_θf W_f, :mod:`inference.shared`),
     +-joined among lstm_input, lstm_recurrent, fc and q; "" none (θ in the biases only)"""
-    dueling: bool = True
+    dueling: bool = False
     """a shared DRQN's head as dueling streams (Wang et al. 2016), Q = V + A - mean_a A, folded into one q
-    layer per θ when served. What any action's return teaches moves V, so an action seldom tried keeps a
-    Q near its state's value instead of its initial one: on ``hundred`` the single head's gap between the
-    best and second-best Q was 2.7x the planner's (1.42 against 0.53), with dueling heads 2.1x (1.14)"""
+    layer per θ when served: what any action's return teaches moves V, so an action seldom tried keeps a Q
+    near its state's value. With ``eps_start`` 0.5 and ``eps_end`` 0.2 it narrowed ``hundred``'s
+    best-vs-second Q gap toward the planner's on two seeds, but learned / exact went 0.405 → 0.501 and
+    0.473 → 0.439 there and 0.975 → 0.945 on ``rescue``: not the default (docs/learned.md)"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -97,12 +98,10 @@ class DRQNConfig:
     """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
-    eps_start: float = 0.5
+    eps_start: float = 0.3
     """ε of ε-greedy exploration at the start"""
-    eps_end: float = 0.2
-    """ε after the decay (0.2 rather than a near-greedy 0.05: the behaviour model needs the Q of every action,
-    not only the greedy one's; on ``hundred`` 0.3 → 0.05 left the best-vs-second gap at 1.42, 0.5 → 0.2 at 0.89,
-    the planner's being 0.53)"""
+    eps_end: float = 0.05
+    """ε after the decay"""
     eps_decay_frac: float = 0.5
     """fraction of the iterations over which ε decays linearly"""
 
