@@ -27,7 +27,7 @@ import orjson
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.records import Attachment, Channel, Chunk, Message, Metadata
+from mcap.records import Attachment, Channel, Chunk, Message, Metadata, Statistics
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
@@ -292,7 +292,8 @@ def _records(data: bytes) -> Iterator[tuple[int, object]]:
             return
         try:
             if in_summary:
-                pass
+                if opcode == Opcode.STATISTICS:  # to check that no data record was skipped (a flipped opcode)
+                    yield pos, Statistics.read(ReadDataStream(io.BytesIO(body)))
             elif opcode == Opcode.DATA_END:
                 in_summary = True
             elif opcode == Opcode.CHUNK:
@@ -357,10 +358,13 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
     scenario_text: str | None = None
     complete = False
     stop: _Stop | None = None
+    statistics: Statistics | None = None
     try:
         for offset, record in _records(data):
             if record is None:
                 complete = True
+            elif isinstance(record, Statistics):
+                statistics = record
             elif isinstance(record, Message):
                 topic = channels.get(record.channel_id)
                 if topic is None:
@@ -393,6 +397,11 @@ def read(path: str | Path, scenario: Scenario | None = None) -> Episode:
         if missing is not None:
             what = f"file is cut off at byte {stop.offset}" if stop.cut else f"file is corrupt: {stop.why}"
             raise RecordingError(f"{path}: {what}, before {missing}")
+    if complete and statistics is not None:
+        held = sum(len(v) for v in messages.values())
+        if held != statistics.message_count:  # a record the walk could not see as a chunk or message
+            raise RecordingError(f"{path}: file is corrupt: its summary counts {statistics.message_count} messages, "
+                                 f"its data section holds {held} (a record's opcode or length is damaged)")
     damage = None if stop is None or stop.cut else stop.why
     return _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered=not complete,
                           damage=damage)

@@ -28,7 +28,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from percept.cli import main
-from recorder import ScenarioError, load_scenario, make_agent, parse_scenario, read, record, topics
+from recorder import RecordingError, ScenarioError, load_scenario, make_agent, parse_scenario, read, record, topics
 from recorder.scenario import NAME_PATTERN
 
 from conftest import TINY
@@ -553,3 +553,22 @@ def test_commands_as_processes_show_no_traceback(box, good, tiny_scenario, tmp_p
         errors = [line for line in proc.stderr.splitlines() if ": error: " in line]
         assert len(errors) == 1 and name in errors[0], proc.stderr
     assert not box.out.exists()
+
+
+def test_a_chunk_whose_opcode_is_flipped_is_not_skipped_silently(good):
+    """A flipped bit that turns a chunk's opcode into a message index's (0x06 -> 0x07) hides its messages
+    from a walk of the data section; the summary's message count exposes it, and the read is refused
+    naming the file (found by test_bit_flips_are_detected_or_harmless on one recording's layout)."""
+    data = bytearray(good.read_bytes())
+    pos, chunks = 8, []
+    while data[pos] != 0x0F:  # data end
+        if data[pos] == 0x06:
+            chunks.append(pos)
+        pos += 9 + int.from_bytes(data[pos + 1: pos + 9], "little")
+    assert len(chunks) >= 2
+    data[chunks[-1]] ^= 1  # the last chunk: the steps before it read back, but the file is not whole
+    flipped = good.parent / "opcode_flipped.mcap"
+    flipped.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=r"opcode_flipped\.mcap: file is corrupt: its summary counts \d+ messages"):
+        read(flipped)
+    assert read(good).n_steps > 0  # the original still reads
