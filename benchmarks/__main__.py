@@ -177,8 +177,10 @@ def bench_replay(table: Table, methods: dict, episodes: list, batches: list[int]
             if name == "learned":
                 gflops = rates[b] * learned_flops_per_step(method) / 1e9
                 table.add("replay", f"learned batch {b} ({len(eps)} recordings)", rates[b], "rec-steps/s")
+                inner = min(b, getattr(method, "max_block", b))
                 table.add("replay", f"learned batch {b}: GFLOP/s / matmul ceiling", gflops / ceiling, "fraction",
-                          TARGETS["learned_ceiling"] if b >= 256 else None, f"{gflops:.1f} GFLOP/s")
+                          TARGETS["learned_ceiling"] if b >= 256 else None,
+                          f"{gflops:.1f} GFLOP/s" + (f"; replayed {inner} at a time (max_block)" if inner < b else ""))
             else:
                 table.add("replay", f"{name} batch {b} ({len(eps)} recordings)", rates[b], "rec-steps/s",
                           TARGETS["exact_rate"] if b >= 256 else None)

@@ -212,7 +212,8 @@ def run_batch(
 ) -> list[Trace]:
     """Replay ``episodes`` through ``method`` together, vectorised over recordings, configurations and
     actions. Recordings are ordered by length and replayed in blocks of ``block_size`` (a block's
-    arrays stay in cache); within a block the recordings still running form a prefix. ``use_actions``
+    arrays stay in cache), or of the method's ``max_block`` where it has one and that is smaller; within
+    a block the recordings still running form a prefix. ``use_actions``
     conditions on recorded actions where a recording has them. Returns one :class:`Trace` per episode,
     in input order."""
     scenario = method.scenario
@@ -231,7 +232,8 @@ def run_batch(
     order = np.argsort([-ep.n_steps for ep in episodes], kind="stable")
     cells = Cells.of(scenario)
     traces: list[Trace | None] = [None] * len(episodes)
-    for lo in range(0, len(order), max(1, block_size)):
+    block_size = max(1, min(block_size, getattr(method, "max_block", block_size)))
+    for lo in range(0, len(order), block_size):
         rows = order[lo: lo + block_size]
         for i, trace in zip(rows, _run_sorted(method, [episodes[i] for i in rows], log_prior, use_actions, cells)):
             traces[i] = trace

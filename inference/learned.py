@@ -55,6 +55,7 @@ def _t(x: torch.Tensor) -> torch.Tensor:
     return x.detach().transpose(1, 2).contiguous()
 
 
+_CACHE_ROWS = 8192  # θ × recordings per replayed block, see LearnedMethod.max_block
 _FLAT_GATHER = 16  # recordings from which _Cell gathers from its flat table
 
 
@@ -62,12 +63,15 @@ class _Cell:
     """One step of an :class:`~inference.models.EnsembleLSTM` on free-cell inputs: the input's W_ih row
     and the bias come from one table lookup, the recurrence is one ``baddbmm`` (none from the zero
     state) accumulating into the looked-up rows in place. Gates are stored in the order (i, f, o, g),
-    so one sigmoid covers three."""
+    so one sigmoid covers all four: g's columns are stored doubled and tanh(x) = 2 σ(2x) - 1 (torch's
+    tanh costs ~6x its sigmoid per element on a 2-core AMD EPYC: 2.9 against 0.46 ns at [32, 256, 64])."""
 
     def __init__(self, lstm):
         hd = lstm.hidden
         order = torch.cat([torch.arange(0, 2 * hd), torch.arange(3 * hd, 4 * hd), torch.arange(2 * hd, 3 * hd)])
-        table = (lstm.w_x + lstm.bias).detach()[..., order]  # [Θ, F, 4H]
+        scale = torch.ones(4 * hd)
+        scale[3 * hd:] = 2.0  # g's pre-activation doubled (exact in floating point)
+        table = (lstm.w_x + lstm.bias).detach()[..., order] * scale  # [Θ, F, 4H]
         n_theta, n_free, _ = table.shape
         # many recordings: rows θ·F + z of the flat table, a gather of whole rows along dim 0 (index_select
         # along dim 1 of [Θ, F, 4H] was 5x slower at 256 recordings); a few: along dim 1, which costs
@@ -75,7 +79,7 @@ class _Cell:
         self.table = table.reshape(n_theta * n_free, 4 * hd).contiguous()  # [Θ·F, 4H]
         self.table3 = self.table.view(n_theta, n_free, 4 * hd)  # [Θ, F, 4H], the same memory
         self.row0 = (torch.arange(n_theta) * n_free)[:, None]  # [Θ, 1]
-        self.w_h = lstm.w_h.detach()[..., order].contiguous()  # [Θ, H, 4H]
+        self.w_h = (lstm.w_h.detach()[..., order] * scale).contiguous()  # [Θ, H, 4H]
         self.table3_np, self.w_h_np = self.table3.numpy(), self.w_h.numpy()  # the same memory
         self.hidden = hd
 
@@ -100,11 +104,13 @@ class _Cell:
 
     def _gates(self, g: torch.Tensor, state: LSTMState | None) -> LSTMState:
         hd = self.hidden
-        s = torch.sigmoid(g[..., : 3 * hd])
-        c = torch.tanh(g[..., 3 * hd:]).mul_(s[..., :hd])
+        s = torch.sigmoid(g)  # i, f, o and σ(2 g)
+        i = s[..., :hd]
+        c = torch.mul(s[..., 3 * hd:], i).mul_(2).sub_(i)  # i tanh(g) = i (2 σ(2g) - 1)
         if state is not None:
             c = c.addcmul_(s[..., hd: 2 * hd], state[1])
-        return torch.tanh(c).mul_(s[..., 2 * hd:]), c
+        o = s[..., 2 * hd: 3 * hd]
+        return torch.mul(c, 2).sigmoid_().mul_(o).mul_(2).sub_(o), c  # o tanh(c)
 
 
 def _logsumexp(x: np.ndarray) -> np.ndarray:
@@ -167,6 +173,10 @@ class LearnedMethod:
         self._drqn = None if behaviour == "uniform" else bank.drqn  # None: π_θ uniform
         self._pred = bank.predictor if predictor == "policy" else bank.blind
         self._log_uniform = -float(np.log(N_ACTIONS))
+        # recordings replayed at once (run_batch splits larger blocks): the step's [Θ, R, 4H] gates and
+        # products stay in cache up to Θ · R ≈ 8192. Measured at one thread, recording-steps/s: rescue
+        # (32 θ) 9.2-9.8k at R = 256 against 7.0-7.2k at 1024; hundred (128 θ) 1176 at 64, 911 at 256.
+        self.max_block = max(8, _CACHE_ROWS // scenario.n_theta)
         self._build()
 
     @property
