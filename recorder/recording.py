@@ -288,6 +288,9 @@ def _records(data: bytes) -> Iterator[tuple[int, object]]:
             raise _Stop(pos, f"cut off at byte {pos}" if not laid_out else
                         f"record at byte {pos} claims {length} bytes, past the end of the file", cut=not laid_out)
         if opcode == Opcode.FOOTER:
+            if laid_out and pos != n - _FOOTER_TAIL:  # a flipped opcode (chunk 0x06 -> 0x02) ends the walk early
+                raise _Stop(pos, f"record at byte {pos} has the footer's opcode, but the footer is at byte "
+                                 f"{n - _FOOTER_TAIL}", False)
             yield pos, None
             return
         try:
@@ -429,6 +432,16 @@ def _attached_scenario(path: Path, text: str) -> Scenario:
     return scenario
 
 
+def _lost_crc_key(key: str) -> bool:
+    """Whether ``key``, the first of a ``percept.session`` record without the CRC, is the CRC's key (written
+    first) after one flipped bit: in its name (one character changed) or in its length (a prefix). Such a
+    record would otherwise read as one from before the CRC, which is not checked."""
+    crc = topics.SESSION_CRC
+    if len(key) == len(crc):
+        return sum(a != b for a, b in zip(key, crc)) == 1
+    return 4 <= len(key) < len(crc) and crc.startswith(key) and bin(len(key) ^ len(crc)).count("1") == 1
+
+
 def _build_episode(path, scenario, channels, messages, metadata, scenario_text, recovered, damage=None) -> Episode:
     if metadata is None:
         raise RecordingError(f"{path}: no {topics.SESSION_METADATA} metadata record: not a percept recording")
@@ -436,9 +449,14 @@ def _build_episode(path, scenario, channels, messages, metadata, scenario_text, 
     if bad_key is not None:
         raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} has key {bad_key[:40]!r}, not a lowercase "
                              f"name: the metadata record is corrupt")
-    if topics.SESSION_CRC in metadata and metadata[topics.SESSION_CRC] != session_crc(metadata):
-        raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} fails its {topics.SESSION_CRC} check: the "
-                             f"metadata record is corrupt")
+    if topics.SESSION_CRC in metadata:
+        if metadata[topics.SESSION_CRC] != session_crc(metadata):
+            raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} fails its {topics.SESSION_CRC} check: "
+                                 f"the metadata record is corrupt")
+    elif _lost_crc_key(next(iter(metadata), "")):
+        raise RecordingError(f"{path}: metadata {topics.SESSION_METADATA} has no {topics.SESSION_CRC} but begins with "
+                             f"key {next(iter(metadata))!r}, its key damaged (a character or the length changed): "
+                             f"the metadata record is corrupt")
     if scenario is None:
         if scenario_text is None:
             raise RecordingError(f"{path}: no {topics.SCENARIO_ATTACHMENT} attachment and no scenario given")

@@ -572,3 +572,43 @@ def test_a_chunk_whose_opcode_is_flipped_is_not_skipped_silently(good):
     with pytest.raises(RecordingError, match=r"opcode_flipped\.mcap: file is corrupt: its summary counts \d+ messages"):
         read(flipped)
     assert read(good).n_steps > 0  # the original still reads
+
+
+def test_a_chunk_whose_opcode_reads_as_the_footer_is_damage(good):
+    """A flipped bit that turns a chunk's opcode into the footer's (0x06 -> 0x02) ended the walk of the
+    data section there, before the summary and its message count, and the steps after it were dropped
+    silently. A footer anywhere but at the file's end is now damage at that byte: the steps before it
+    read back, marked damaged, and `infer --strict` refuses the file."""
+    data = bytearray(good.read_bytes())
+    pos, chunks = 8, []
+    while data[pos] != 0x0F:  # data end
+        if data[pos] == 0x06:
+            chunks.append(pos)
+        pos += 9 + int.from_bytes(data[pos + 1: pos + 9], "little")
+    data[chunks[-1]] ^= 0x04  # the last chunk: the steps before it read back
+    flipped = good.parent / "footer_flipped.mcap"
+    flipped.write_bytes(bytes(data))
+    ep, original = read(flipped), read(good)
+    assert ep.damage is not None and f"byte {chunks[-1]} has the footer's opcode" in ep.damage
+    assert 0 < ep.n_steps < original.n_steps
+    assert np.array_equal(ep.observations, original.observations[: len(ep.observations)])
+    assert main(["infer", str(flipped), "--out", str(good.parent / "r.parquet"), "--strict"]) == 2
+
+
+@pytest.mark.parametrize("where", ["name", "length"])
+def test_a_session_record_that_lost_its_crc_key_is_refused(good, where):
+    """A flipped bit in the session_crc32 key's name (or its length) renamed the key, so the reader found
+    no CRC to check and took the changed metadata (13 of a tiny recording's bytes, bit 0). The CRC is
+    written first: a record without it whose first key is one flipped bit from it is refused, naming the
+    file. Records without a CRC otherwise still read (the shipped samples predate it; other writers)."""
+    data = bytearray(good.read_bytes())
+    key = topics.SESSION_CRC.encode()
+    at = data.index(key)
+    assert data.count(key) == 1 and int.from_bytes(data[at - 4: at], "little") == len(key)
+    data[at + 3 if where == "name" else at - 4] ^= 1  # "session" -> "sesrion"; length 13 -> 12
+    flipped = good.parent / f"crc_key_{where}.mcap"
+    flipped.write_bytes(bytes(data))
+    with pytest.raises(RecordingError, match=rf"crc_key_{where}\.mcap: metadata percept\.session .*corrupt"):
+        read(flipped)
+    sample = sorted(Path(__file__).parents[1].glob("recordings/**/*.mcap"))[0]
+    assert topics.SESSION_CRC not in read(sample).metadata and read(sample).n_steps > 0
