@@ -59,7 +59,7 @@ def main() -> None:
             blind = [ep.without_ground_truth() for ep in episodes]
             scores = {}
             variants = [("exact", {}), ("learned/categorical", {"likelihood": "categorical"})]
-            variants += [(f"learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
+            variants += [("learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
                          for xi in args.xi]
             blind_variants = [("exact-blind", {}), ("trajectory", {}), ("trajectory-pi", {})]
             for name, kwargs in variants + blind_variants:

@@ -28,7 +28,7 @@ from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, Writer
 
 from percept.cli import main
-from recorder import RecordingError, ScenarioError, load_scenario, make_agent, parse_scenario, read, record, topics
+from recorder import RecordingError, ScenarioError, make_agent, parse_scenario, read, record, topics
 from recorder.scenario import NAME_PATTERN
 
 from conftest import TINY

@@ -5,7 +5,6 @@ folder (MINARI_DATASETS_PATH, else ~/.minari/datasets); load it with minari.load
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 
 HELP = "export recordings (to a Minari dataset)"
 FORMATS = ("minari",)
