@@ -338,3 +338,27 @@ def test_default_networks_learn_from_reward_alone(tmp_path):
     terminated = np.array(meta["metrics"]["greedy_terminated_per_theta"])
     assert terminated.shape == (scenario.n_theta,) and (terminated > 0.5).all(), terminated
 
+
+
+def test_derived_drqn_budget_gives_each_theta_its_rounds_when_a_shared_drqn_samples_theta():
+    """A shared DRQN collects for ``theta_batch`` configurations per iteration, so with more θ than that
+    the derived iterations grow by Θ / theta_batch (each θ gets the rounds the scenario's size calls for);
+    per-θ members, or a batch covering every θ, keep the plain derivation."""
+    from inference.training.config import resolve
+
+    grid = "#######\n#S1234#\n#.....#\n#5...H#\n#######"
+    cells = "".join(f'[cells.{c}]\noptions = ["empty", "wall"]\n' for c in "12345")
+    scenario = parse_scenario(f'name = "five"\ngrid = """\n{grid}\n"""\n{cells}[episode]\nhorizon = 30\n')
+    assert scenario.n_theta == 32
+    world = scenario.world
+    plain = round(0.08 * world.n_masks * world.n_free * 30)
+    base = {"iterations_per_state_step": 0.08, "min_iterations": 1, "max_iterations": 10**6}
+
+    def derived(**drqn):
+        return resolve(scenario, preset("full", seed=0, drqn=base | drqn)).drqn.iterations
+
+    assert derived(model="members", theta_batch=8) == plain
+    assert derived(model="shared", theta_batch=32) == plain
+    assert derived(model="shared", theta_batch=0) == plain
+    assert derived(model="shared", theta_batch=8) == round(0.08 * world.n_masks * world.n_free * 30 * 4)
+    assert derived(model="shared", theta_batch=8, max_iterations=plain) == plain  # the bound still holds

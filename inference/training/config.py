@@ -333,9 +333,12 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     """``config`` with its budget derived from ``scenario`` where it is left at 0: the DRQN's
     iterations grow with what there is to explore, ``iterations_per_state_step · M · F · T`` (rescued
     sets M, cells F, horizon T; the sparser and longer the task, the more), within
-    [``min_iterations``, ``max_iterations``]. Nothing here grows with the number of configurations:
-    every θ explores in parallel. Predictors of model ``auto`` become per-θ members up to
-    ``predictor.max_members`` configurations, shared beyond."""
+    [``min_iterations``, ``max_iterations``]. Every θ explores in parallel, so that count does not grow
+    with the number of configurations, except where a shared DRQN collects for ``theta_batch`` < Θ
+    configurations per iteration: there it is multiplied by Θ / ``theta_batch`` (before the bounds), so each
+    θ still gets the derived number of collect-and-learn rounds (``hundred``, 128 θ: 691 → 2765; on seed 1
+    2100 iterations took learned / exact from 0.405 to 0.514, docs/learned.md). Predictors of model
+    ``auto`` become per-θ members up to ``predictor.max_members`` configurations, shared beyond."""
     if config.predictor.model == "auto":
         kind = "members" if scenario.n_theta <= config.predictor.max_members else "shared"
         config = config.replace(predictor={"model": kind})
@@ -343,7 +346,10 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     if d.iterations > 0:
         return config
     world = scenario.world
-    n = round(d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon)
+    n = d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon
+    if d.model == "shared" and 0 < d.theta_batch < scenario.n_theta:
+        n *= scenario.n_theta / d.theta_batch  # each iteration serves theta_batch of the Θ configurations
+    n = round(n)
     return config.replace(drqn={"iterations": int(min(max(n, d.min_iterations), d.max_iterations))})
 
 
