@@ -97,10 +97,25 @@ class _Cell:
         """The step of one recording at input ``z``: the recurrence's product by numpy's matmul (see
         :class:`_OneLayout`), plus the table's row; the gates as in :meth:`__call__`."""
         if state is None:
-            return self._gates(self.table3[:, z: z + 1], None)  # [Θ, 1, 4H], a view: read, never written
+            return self._gates_one(self.table3_np[:, z: z + 1], None)  # [Θ, 1, 4H], a view: read, never written
         g = np.matmul(state[0].numpy(), self.w_h_np)  # [Θ, 1, 4H]
         g += self.table3_np[:, z: z + 1]
-        return self._gates(torch.from_numpy(g), state)
+        return self._gates_one(g, state[1].numpy())
+
+    def _gates_one(self, g: np.ndarray, c_prev: np.ndarray | None) -> LSTMState:
+        """:meth:`_gates` of one recording in numpy, with numpy's tanh (g's columns hold 2g): on [Θ, 1, 4H]
+        torch's per-call cost outweighs the arithmetic (19 against 31 µs at H = 64, 15 against 28 at 32)."""
+        hd = self.hidden
+        s = np.tanh(g[..., : 3 * hd] * np.float32(0.5))  # σ(x) = (1 + tanh(x / 2)) / 2 of i, f, o: no overflow
+        s *= np.float32(0.5)
+        s += np.float32(0.5)
+        c = np.tanh(g[..., 3 * hd:] * np.float32(0.5))
+        c *= s[..., :hd]
+        if c_prev is not None:
+            c += s[..., hd: 2 * hd] * c_prev
+        h = np.tanh(c)
+        h *= s[..., 2 * hd:]
+        return torch.from_numpy(h), torch.from_numpy(c)
 
     def _gates(self, g: torch.Tensor, state: LSTMState | None) -> LSTMState:
         hd = self.hidden
