@@ -555,16 +555,22 @@ def test_commands_as_processes_show_no_traceback(box, good, tiny_scenario, tmp_p
     assert not box.out.exists()
 
 
-def test_a_chunk_whose_opcode_is_flipped_is_not_skipped_silently(good):
-    """A flipped bit that turns a chunk's opcode into a message index's (0x06 -> 0x07) hides its messages
-    from a walk of the data section; the summary's message count exposes it, and the read is refused
-    naming the file (found by test_bit_flips_are_detected_or_harmless on one recording's layout)."""
-    data = bytearray(good.read_bytes())
+def _chunk_offsets(data: bytes) -> list[int]:
+    """Byte offsets of the chunk records (opcode 0x06) of an MCAP file's data section."""
     pos, chunks = 8, []
     while data[pos] != 0x0F:  # data end
         if data[pos] == 0x06:
             chunks.append(pos)
         pos += 9 + int.from_bytes(data[pos + 1: pos + 9], "little")
+    return chunks
+
+
+def test_a_chunk_whose_opcode_is_flipped_is_not_skipped_silently(good):
+    """A flipped bit that turns a chunk's opcode into a message index's (0x06 -> 0x07) hides its messages
+    from a walk of the data section; the summary's message count exposes it, and the read is refused
+    naming the file (found by test_bit_flips_are_detected_or_harmless on one recording's layout)."""
+    data = bytearray(good.read_bytes())
+    chunks = _chunk_offsets(data)
     assert len(chunks) >= 2
     data[chunks[-1]] ^= 1  # the last chunk: the steps before it read back, but the file is not whole
     flipped = good.parent / "opcode_flipped.mcap"
@@ -580,11 +586,7 @@ def test_a_chunk_whose_opcode_reads_as_the_footer_is_damage(good):
     silently. A footer anywhere but at the file's end is now damage at that byte: the steps before it
     read back, marked damaged, and `infer --strict` refuses the file."""
     data = bytearray(good.read_bytes())
-    pos, chunks = 8, []
-    while data[pos] != 0x0F:  # data end
-        if data[pos] == 0x06:
-            chunks.append(pos)
-        pos += 9 + int.from_bytes(data[pos + 1: pos + 9], "little")
+    chunks = _chunk_offsets(data)
     data[chunks[-1]] ^= 0x04  # the last chunk: the steps before it read back
     flipped = good.parent / "footer_flipped.mcap"
     flipped.write_bytes(bytes(data))
