@@ -95,7 +95,7 @@ class _Cell:
 
     def one(self, z: int, state: LSTMState | None) -> LSTMState:
         """The step of one recording at input ``z``: the recurrence's product by numpy's matmul (see
-        :class:`_OneLayout`), plus the table's row; the gates as in :meth:`__call__`."""
+        :class:`_OneLayout`), plus the table's row; the gates by :meth:`_gates_one`."""
         if state is None:
             return self._gates_one(self.table3_np[:, z: z + 1], None)  # [Θ, 1, 4H], a view: read, never written
         g = np.matmul(state[0].numpy(), self.w_h_np)  # [Θ, 1, 4H]
@@ -104,7 +104,7 @@ class _Cell:
 
     def _gates_one(self, g: np.ndarray, c_prev: np.ndarray | None) -> LSTMState:
         """:meth:`_gates` of one recording in numpy, with numpy's tanh (g's columns hold 2g): on [Θ, 1, 4H]
-        torch's per-call cost outweighs the arithmetic (19 against 31 µs at H = 64, 15 against 28 at 32)."""
+        torch's per-call cost outweighs the arithmetic (21 against 31 µs at H = 64, 17 against 28 at 32)."""
         hd = self.hidden
         s = np.tanh(g[..., : 3 * hd] * np.float32(0.5))  # σ(x) = (1 + tanh(x / 2)) / 2 of i, f, o: no overflow
         s *= np.float32(0.5)
