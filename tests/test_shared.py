@@ -342,7 +342,7 @@ def test_default_networks_learn_from_reward_alone(tmp_path):
 
 def test_derived_drqn_budget_gives_each_theta_its_rounds_when_a_shared_drqn_samples_theta():
     """A shared DRQN collects for ``theta_batch`` configurations per iteration, so with more θ than that
-    the derived iterations grow by Θ / theta_batch (each θ gets the rounds the scenario's size calls for);
+    the derived iterations grow by ⌈Θ / theta_batch⌉ (each θ gets the rounds the scenario's size calls for);
     per-θ members, or a batch covering every θ, keep the plain derivation."""
     from inference.training.config import resolve
 
@@ -362,3 +362,5 @@ def test_derived_drqn_budget_gives_each_theta_its_rounds_when_a_shared_drqn_samp
     assert derived(model="shared", theta_batch=0) == plain
     assert derived(model="shared", theta_batch=8) == round(0.08 * world.n_masks * world.n_free * 30 * 4)
     assert derived(model="shared", theta_batch=8, max_iterations=plain) == plain  # the bound still holds
+    # 12 of 32 per iteration: one θ is visited every ⌈32 / 12⌉ = 3 iterations (theta_rows' epoch), not 2.67
+    assert derived(model="shared", theta_batch=12) == round(0.08 * world.n_masks * world.n_free * 30 * 3)

@@ -308,14 +308,20 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {})}
 
 
+def theta_epoch(n_theta: int, theta_batch: int) -> int:
+    """Steps of a shared network between two visits of one θ: ⌈Θ / theta_batch⌉ where ``theta_batch``
+    samples θ (0 < theta_batch < Θ), else 1 (every θ at every step)."""
+    return -(-n_theta // theta_batch) if 0 < theta_batch < n_theta else 1
+
+
 def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], step: int) -> np.ndarray | None:
     """The θ (sorted positions) a shared network trains on at ``step`` of a phase (``key``): with a
     ``theta_batch`` below ``n_theta``, the step's share of a permutation of every θ drawn per epoch of
-    ⌈Θ / theta_batch⌉ steps (each θ once per epoch, the shares as even as can be, none above
+    :func:`theta_epoch` steps (each θ once per epoch, the shares as even as can be, none above
     ``theta_batch``); None: every θ."""
-    if theta_batch <= 0 or theta_batch >= n_theta:
+    per_epoch = theta_epoch(n_theta, theta_batch)
+    if per_epoch == 1:
         return None
-    per_epoch = -(-n_theta // theta_batch)
     epoch, at = divmod(step, per_epoch)
     order = np.random.default_rng([int(seed), *key, epoch]).permutation(n_theta)
     return np.sort(np.array_split(order, per_epoch)[at])
@@ -324,7 +330,7 @@ def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], 
 def data_episodes(n_theta: int, config: PredictorConfig, episodes: int) -> int:
     """Trajectories per θ of a predictor's dataset: ``episodes``, or for shared predictors trained on
     ``theta_batch`` θ per step, ``episodes · theta_batch / Θ`` (at least ``min_episodes``)."""
-    if config.model != "shared" or not 0 < config.theta_batch < n_theta:
+    if config.model != "shared" or theta_epoch(n_theta, config.theta_batch) == 1:
         return episodes
     return max(config.min_episodes, -(-episodes * config.theta_batch // n_theta))
 
@@ -335,8 +341,9 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     sets M, cells F, horizon T; the sparser and longer the task, the more), within
     [``min_iterations``, ``max_iterations``]. Every θ explores in parallel, so that count does not grow
     with the number of configurations, except where a shared DRQN collects for ``theta_batch`` < Θ
-    configurations per iteration: there it is multiplied by Θ / ``theta_batch`` (before the bounds), so each
-    θ still gets the derived number of collect-and-learn rounds (``hundred``, 128 θ: 691 → 2765; on seed 1
+    configurations per iteration: there it is multiplied by the iterations between two visits of one θ,
+    :func:`theta_epoch` = ⌈Θ / ``theta_batch``⌉ (before the bounds), so each θ still gets the derived number
+    of collect-and-learn rounds (``hundred``, 128 θ: 691 → 2765; on seed 1
     2100 iterations took learned / exact from 0.405 to 0.514, docs/learned.md). Predictors of model
     ``auto`` become per-θ members up to ``predictor.max_members`` configurations, shared beyond."""
     if config.predictor.model == "auto":
@@ -347,8 +354,8 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
         return config
     world = scenario.world
     n = d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon
-    if d.model == "shared" and 0 < d.theta_batch < scenario.n_theta:
-        n *= scenario.n_theta / d.theta_batch  # each iteration serves theta_batch of the Θ configurations
+    if d.model == "shared":
+        n *= theta_epoch(scenario.n_theta, d.theta_batch)  # each iteration serves theta_batch of the Θ configurations
     n = round(n)
     return config.replace(drqn={"iterations": int(min(max(n, d.min_iterations), d.max_iterations))})
 
