@@ -1,0 +1,121 @@
+"""Where a bank's learned π_θ misses the simulated person: the actions of fresh planner recordings to which
+the learned behaviour model under the true θ* gives less than e^-3, broken down by what the person knew.
+
+The planner acts by softmax(η Q*_θ(z, m, ·)) at its reading z and rescued set m; the DRQN sees only the
+readings. Two explanations of a miss that would not be the DRQN's fault, each checked with the exact filter
+under θ* (the ideal observer of the same recording, run step by step):
+
+- the rescued set m is hidden from the DRQN but known to the person: where the filter is unsure of m, the
+  DRQN's Q(h) may be a compromise between "go back" and "go on" (rows by the filter's max_m P(m | Z, θ*));
+- the person trusts the reading, the DRQN its history: where the reading is wrong, the two may disagree
+  (rows by whether the reading is the true cell and whether the filter puts ≥ 0.9 on it).
+
+Then, at the misses where the reading is right and the filter sure of it: how often the DRQN's greedy
+action under θ* is the planner's likely action (probability > 0.5) under some other configuration θ'
+(against a random other action as the control), and how often the learned π under some θ' gives the
+planner's action more than 0.2: the DRQN has learned the behaviour but attached it to other θ.
+
+Usage: python benchmarks/behaviour_misses.py --scenario FILE --bank DIR [--episodes 5] [--seed 20251213]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from inference import run_batch
+from inference.engine import observation_indices
+from inference.methods import make_method
+from recorder import load_scenario, make_agent, read, record
+
+MISS = -3.0  # log π below which an action counts as missed
+
+
+def exact_beliefs(method, scenario, episode):
+    """Per acted step k of one recording, under the true θ: the exact filter's max_m P(m | Z_0:k, a_0:k-1)
+    and its P(the person stands on the reading z_k), both [K]."""
+    obs = scenario.world.obs_probs
+    window = [np.flatnonzero((obs[:, :, z] > 0).any(axis=0)) for z in range(obs.shape[1])]
+    z, a, th = observation_indices(episode, scenario), np.asarray(episode.actions), episode.ground_truth.theta
+    m_sure, on_reading = np.empty(len(a)), np.empty(len(a))
+    state, _ = method.start(z[:1])
+    for k in range(len(a)):
+        mass = state.mass[0, th]
+        m_sure[k] = mass.max() / max(mass.sum(), 1e-30)
+        cells = state.alpha[0, :, th].sum(-1)  # [window slots of z_k]
+        on_reading[k] = cells[np.flatnonzero(window[z[k]] == z[k])[0]] / max(cells.sum(), 1e-30)
+        state, _ = method.step(state, z[k + 1:k + 2], a[k:k + 1])
+    return m_sure, on_reading
+
+
+def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
+    """The figures the script prints, as a dict of arrays over every acted step and summaries."""
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
+                       Path(tmp), {})
+        recordings = [read(p) for p in paths]
+    blind = [r.without_ground_truth() for r in recordings]  # inference never sees θ
+    exact = make_method("exact", scenario)
+    learned_traces = run_batch(make_method("learned", scenario, bank=bank), blind)
+    exact_traces = run_batch(exact, blind)
+    rng = np.random.default_rng(seed)
+    cols = {k: [] for k in ("log_pi", "log_pi_exact", "m_sure", "on_reading", "right", "greedy_elsewhere",
+                            "random_elsewhere", "learned_elsewhere")}
+    for rec, lt, et in zip(recordings, learned_traces, exact_traces, strict=True):
+        a, th = np.asarray(rec.actions), rec.ground_truth.theta
+        k = np.arange(len(a))
+        pl, pe = lt.theta_action_probs[: len(a)], et.theta_action_probs[: len(a)]  # [K, Θ, A]
+        m_sure, on_reading = exact_beliefs(exact, scenario, rec)
+        cells = scenario.world.index_of
+        true = cells[rec.ground_truth.positions[: len(a), 0], rec.ground_truth.positions[: len(a), 1]]
+        greedy = pl[:, th].argmax(-1)
+        other = (a + rng.integers(1, 4, len(a))) % 4
+        cols["log_pi"].append(np.log(pl[k, th, a] + 1e-12))
+        cols["log_pi_exact"].append(np.log(pe[k, th, a] + 1e-12))
+        cols["m_sure"].append(m_sure)
+        cols["on_reading"].append(on_reading)
+        cols["right"].append(true == observation_indices(rec, scenario)[: len(a)])
+        cols["greedy_elsewhere"].append(pe[k, :, greedy].max(-1) > 0.5)
+        cols["random_elsewhere"].append(pe[k, :, other].max(-1) > 0.5)
+        cols["learned_elsewhere"].append(pl[k, :, a].max(-1) > 0.2)
+    return {name: np.concatenate(v) for name, v in cols.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default="rescue")
+    parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
+    parser.add_argument("--episodes", type=int, default=5, help="planner recordings per θ")
+    parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
+    args = parser.parse_args()
+    scenario = load_scenario(args.scenario)
+    r = misses(scenario, args.bank, args.episodes, args.seed)
+    lp, le = r["log_pi"], r["log_pi_exact"]
+    missed = lp < MISS
+    print(f"{scenario.name}: {scenario.n_theta} configurations, {len(lp)} acted steps of {args.episodes} planner "
+          f"recordings per θ (seed {args.seed}); a miss: learned π_θ*(a) < e^{MISS:g} (exact's own in brackets)")
+
+    def row(label: str, s: np.ndarray) -> None:
+        print(f"  {label:46s} {s.mean():6.3f} of steps  misses {np.mean(missed[s]):.3f} ({np.mean(le[s] < MISS):.3f}),"
+              f" < e^-8 {np.mean(lp[s] < -8):.3f}  holds {missed[s].sum() / max(missed.sum(), 1):.3f} of all misses")
+
+    row("all steps", np.ones_like(missed))
+    sure = r["m_sure"]
+    for lo, hi in ((0.0, 0.9), (0.9, 0.99), (0.99, 1.01)):
+        row(f"max_m P(m | Z, θ*) in [{lo:g}, {min(hi, 1):g}{')' if hi < 1 else ']'}", (sure >= lo) & (sure < hi))
+    right, on = r["right"], r["on_reading"] >= 0.9
+    for label, s in (("reading right, filter on it >= 0.9", right & on), ("reading right, filter on it < 0.9", right & ~on),
+                     ("reading wrong, filter on it >= 0.9", ~right & on), ("reading wrong, filter on it < 0.9", ~right & ~on)):
+        row(label, s)
+    known = missed & right & on
+    print(f"  at the {known.sum()} misses where the reading is right and the filter sure of it:")
+    print(f"    DRQN's greedy action under θ* is the planner's likely action (> 0.5) under some θ': "
+          f"{np.mean(r['greedy_elsewhere'][known]):.3f} (a random other action: {np.mean(r['random_elsewhere'][known]):.3f})")
+    print(f"    the learned π under some θ' gives the planner's action > 0.2: {np.mean(r['learned_elsewhere'][known]):.3f}")
+
+
+if __name__ == "__main__":
+    main()
