@@ -99,6 +99,9 @@ def main() -> None:
           f"recordings per θ (seed {args.seed}); a miss: learned π_θ*(a) < e^{MISS:g} (exact's own in brackets)")
 
     def row(label: str, s: np.ndarray) -> None:
+        if not s.any():
+            print(f"  {label:46s} {0.0:6.3f} of steps")
+            return
         print(f"  {label:46s} {s.mean():6.3f} of steps  misses {np.mean(missed[s]):.3f} ({np.mean(le[s] < MISS):.3f}),"
               f" < e^-8 {np.mean(lp[s] < -8):.3f}  holds {missed[s].sum() / max(missed.sum(), 1):.3f} of all misses")
 

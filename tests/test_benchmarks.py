@@ -59,3 +59,22 @@ def test_behaviour_fit_scores_the_drqn_against_the_planner(rescue):
     same = behaviour_fit(rescue, bank_like, episodes=1, seed=5)
     assert same["argmax_agree"] == 1.0 and np.isclose(same["gap_drqn"], same["gap_planner"])
     assert np.isclose(same["log_pi_eta_x1"], same["log_pi_planner"])
+
+
+def test_behaviour_misses_breaks_the_shipped_banks_misses_down(rescue):
+    """benchmarks/behaviour_misses.py on the shipped rescue bank: one row per acted step, the exact
+    filter's beliefs in range and never zero on the true cell where the reading is it, the exact model
+    missing the planner's own actions rarely, and the learned one less often than a poor fit would."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from behaviour_misses import MISS, misses
+
+    r = misses(rescue, None, episodes=1, seed=5)
+    n = len(r["log_pi"])
+    assert n > 500 and all(len(v) == n for v in r.values())
+    assert (r["m_sure"] > 0).all() and (r["m_sure"] <= 1 + 1e-6).all()
+    assert (r["on_reading"] >= 0).all() and (r["on_reading"] <= 1 + 1e-6).all()
+    assert (r["on_reading"][r["right"]] > 0).all()  # the true cell is never ruled out by the filter
+    assert np.mean(r["log_pi_exact"] < MISS) < 0.05  # the planner's own model (measured 0.020 at 5 per θ)
+    assert np.mean(r["log_pi"] < MISS) < 0.15  # the shipped bank (measured 0.048)
