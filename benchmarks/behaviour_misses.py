@@ -37,8 +37,6 @@ MISS = -3.0  # log π below which an action counts as missed
 def exact_beliefs(method, scenario, episode):
     """Per acted step k of one recording, under the true θ: the exact filter's max_m P(m | Z_0:k, a_0:k-1)
     and its P(the person stands on the reading z_k), both [K]."""
-    obs = scenario.world.obs_probs
-    window = [np.flatnonzero((obs[:, :, z] > 0).any(axis=0)) for z in range(obs.shape[1])]
     z, a, th = observation_indices(episode, scenario), np.asarray(episode.actions), episode.ground_truth.theta
     m_sure, on_reading = np.empty(len(a)), np.empty(len(a))
     state, _ = method.start(z[:1])
@@ -46,7 +44,7 @@ def exact_beliefs(method, scenario, episode):
         mass = state.mass[0, th]
         m_sure[k] = mass.max() / max(mass.sum(), 1e-30)
         cells = state.alpha[0, :, th].sum(-1)  # [window slots of z_k]
-        on_reading[k] = cells[np.flatnonzero(window[z[k]] == z[k])[0]] / max(cells.sum(), 1e-30)
+        on_reading[k] = cells[np.flatnonzero(method.window[z[k]] == z[k])[0]] / max(cells.sum(), 1e-30)
         state, _ = method.step(state, z[k + 1:k + 2], a[k:k + 1])
     return m_sure, on_reading
 
@@ -69,8 +67,8 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
         k = np.arange(len(a))
         pl, pe = lt.theta_action_probs[: len(a)], et.theta_action_probs[: len(a)]  # [K, Θ, A]
         m_sure, on_reading = exact_beliefs(exact, scenario, rec)
-        cells = scenario.world.index_of
-        true = cells[rec.ground_truth.positions[: len(a), 0], rec.ground_truth.positions[: len(a), 1]]
+        index = scenario.world.index_of
+        true = index[rec.ground_truth.positions[: len(a), 0], rec.ground_truth.positions[: len(a), 1]]
         greedy = pl[:, th].argmax(-1)
         other = (a + rng.integers(1, 4, len(a))) % 4
         cols["log_pi"].append(np.log(pl[k, th, a] + 1e-12))

@@ -84,6 +84,7 @@ class ExactMethod:
         valid = window < n_free  # [Z, K]
         cell = np.where(valid, window, 0)
         self._k = k
+        self.window = window  # [Z, K]: the cell in each window slot of reading z (n_free: padding)
 
         def per_cell(table: np.ndarray) -> np.ndarray:
             """[Θ, F, M] -> [Z, K, Θ, M] on the window cells (zero on padding slots)."""
