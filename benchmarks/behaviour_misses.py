@@ -13,7 +13,9 @@ under θ* (the ideal observer of the same recording, run step by step):
 Then, at the misses where the reading is right and the filter sure of it: how often the DRQN's greedy
 action under θ* is the planner's likely action (probability > 0.5) under some other configuration θ'
 (against a random other action as the control), and how often the learned π under some θ' gives the
-planner's action more than 0.2: the DRQN has learned the behaviour but attached it to other θ.
+planner's action more than 0.2: the DRQN has learned the behaviour but attached it to other θ. Last, how
+far the learned next-action prediction is from the exact one (total variation) under θ* and under the
+other configurations, whose DRQNs are read on histories of θ*, not of their own θ.
 
 Usage: python benchmarks/behaviour_misses.py --scenario FILE --bank DIR [--episodes 5] [--seed 20251213]
 """
@@ -61,7 +63,7 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
     exact_traces = run_batch(exact, blind)
     rng = np.random.default_rng(seed)
     cols = {k: [] for k in ("log_pi", "log_pi_exact", "m_sure", "on_reading", "right", "greedy_elsewhere",
-                            "random_elsewhere", "learned_elsewhere")}
+                            "random_elsewhere", "learned_elsewhere", "tv_true", "tv_other")}
     for rec, lt, et in zip(recordings, learned_traces, exact_traces, strict=True):
         a, th = np.asarray(rec.actions), rec.ground_truth.theta
         k = np.arange(len(a))
@@ -79,6 +81,9 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
         cols["greedy_elsewhere"].append(pe[k, :, greedy].max(-1) > 0.5)
         cols["random_elsewhere"].append(pe[k, :, other].max(-1) > 0.5)
         cols["learned_elsewhere"].append(pl[k, :, a].max(-1) > 0.2)
+        tv = 0.5 * np.abs(pl - pe).sum(-1)  # [K, Θ] total variation of learned and exact next-action predictions
+        cols["tv_true"].append(tv[:, th])
+        cols["tv_other"].append(np.delete(tv, th, axis=1).mean(1))
     return {name: np.concatenate(v) for name, v in cols.items()}
 
 
@@ -116,6 +121,8 @@ def main() -> None:
     print(f"    DRQN's greedy action under θ* is the planner's likely action (> 0.5) under some θ': "
           f"{np.mean(r['greedy_elsewhere'][known]):.3f} (a random other action: {np.mean(r['random_elsewhere'][known]):.3f})")
     print(f"    the learned π under some θ' gives the planner's action > 0.2: {np.mean(r['learned_elsewhere'][known]):.3f}")
+    print(f"  total variation between the learned and the exact next-action prediction, mean over steps: under θ* "
+          f"{r['tv_true'].mean():.3f}, under the other θ' (on θ*'s recordings) {r['tv_other'].mean():.3f}")
 
 
 if __name__ == "__main__":
