@@ -52,7 +52,7 @@ def exact_beliefs(method, scenario, episode):
 
 
 def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
-    """The figures the script prints, as a dict of arrays over every acted step and summaries."""
+    """The figures the script prints, as a dict of arrays with one value per acted step of every recording."""
     with tempfile.TemporaryDirectory() as tmp:
         paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
                        Path(tmp), {})
