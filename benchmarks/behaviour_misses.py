@@ -36,10 +36,10 @@ from recorder import load_scenario, make_agent, read, record
 MISS = -3.0  # log π below which an action counts as missed
 
 
-def exact_beliefs(method, scenario, episode):
-    """Per acted step k of one recording, under the true θ: the exact filter's max_m P(m | Z_0:k, a_0:k-1)
-    and its P(the person stands on the reading z_k), both [K]."""
-    z, a, th = observation_indices(episode, scenario), np.asarray(episode.actions), episode.ground_truth.theta
+def exact_beliefs(method, episode, z: np.ndarray):
+    """Per acted step k of one recording (readings ``z``, free-cell indices), under the true θ: the exact
+    filter's max_m P(m | Z_0:k, a_0:k-1) and its P(the person stands on the reading z_k), both [K]."""
+    a, th = np.asarray(episode.actions), episode.ground_truth.theta
     m_sure, on_reading = np.empty(len(a)), np.empty(len(a))
     state, _ = method.start(z[:1])
     for k in range(len(a)):
@@ -61,15 +61,15 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
     exact = make_method("exact", scenario)
     learned_traces = run_batch(make_method("learned", scenario, bank=bank), blind)
     exact_traces = run_batch(exact, blind)
-    rng = np.random.default_rng(seed)
+    rng, index = np.random.default_rng(seed), scenario.world.index_of
     cols = {k: [] for k in ("log_pi", "log_pi_exact", "m_sure", "on_reading", "right", "greedy_elsewhere",
                             "random_elsewhere", "learned_elsewhere", "tv_true", "tv_other")}
     for rec, lt, et in zip(recordings, learned_traces, exact_traces, strict=True):
         a, th = np.asarray(rec.actions), rec.ground_truth.theta
         k = np.arange(len(a))
         pl, pe = lt.theta_action_probs[: len(a)], et.theta_action_probs[: len(a)]  # [K, Θ, A]
-        m_sure, on_reading = exact_beliefs(exact, scenario, rec)
-        index = scenario.world.index_of
+        z = observation_indices(rec, scenario)
+        m_sure, on_reading = exact_beliefs(exact, rec, z)
         true = index[rec.ground_truth.positions[: len(a), 0], rec.ground_truth.positions[: len(a), 1]]
         greedy = pl[:, th].argmax(-1)
         other = (a + rng.integers(1, 4, len(a))) % 4
@@ -77,7 +77,7 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
         cols["log_pi_exact"].append(np.log(pe[k, th, a] + 1e-12))
         cols["m_sure"].append(m_sure)
         cols["on_reading"].append(on_reading)
-        cols["right"].append(true == observation_indices(rec, scenario)[: len(a)])
+        cols["right"].append(true == z[: len(a)])
         cols["greedy_elsewhere"].append(pe[k, :, greedy].max(-1) > 0.5)
         cols["random_elsewhere"].append(pe[k, :, other].max(-1) > 0.5)
         cols["learned_elsewhere"].append(pl[k, :, a].max(-1) > 0.2)
