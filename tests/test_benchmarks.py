@@ -78,3 +78,19 @@ def test_behaviour_misses_breaks_the_shipped_banks_misses_down(rescue):
     assert (r["on_reading"][r["right"]] > 0).all()  # the true cell is never ruled out by the filter
     assert np.mean(r["log_pi_exact"] < MISS) < 0.05  # the planner's own model (measured 0.020 at 5 per θ)
     assert np.mean(r["log_pi"] < MISS) < 0.15  # the shipped bank (measured 0.048)
+
+
+def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(rescue):
+    """benchmarks/behaviour_swap.py on the shipped rescue bank: with no row swapped it is the learned
+    method, with π uniform it is trajectory-pi (both from run_batch); the person's own behaviour model in
+    every row scores above the learned one, and uniform below it."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from behaviour_swap import behaviour_swap
+
+    r = behaviour_swap(rescue, None, episodes=1, seed=5)
+    assert r["recordings"] == rescue.n_theta
+    assert np.isclose(r["learned"], r["learned_run_batch"], rtol=1e-6)
+    assert np.isclose(r["uniform"], r["trajectory-pi"], rtol=1e-6)
+    assert r["every"] > r["learned"] > r["uniform"]  # measured 0.990 / 0.967 / 0.870 of exact at seed 20251213
