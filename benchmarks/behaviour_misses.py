@@ -22,16 +22,13 @@ Usage: python benchmarks/behaviour_misses.py --scenario FILE --bank DIR [--episo
 
 from __future__ import annotations
 
-import argparse
-import tempfile
-from pathlib import Path
-
 import numpy as np
 
 from inference import run_batch
 from inference.engine import observation_indices
 from inference.methods import make_method
-from recorder import load_scenario, make_agent, read, record
+from learned_quality import diagnostic_parser, planner_recordings
+from recorder import load_scenario
 
 MISS = -3.0  # log π below which an action counts as missed
 
@@ -53,10 +50,7 @@ def exact_beliefs(method, episode, z: np.ndarray):
 
 def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
     """The figures the script prints, as a dict of arrays with one value per acted step of every recording."""
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
-                       Path(tmp), {})
-        recordings = [read(p) for p in paths]
+    recordings = planner_recordings(scenario, episodes, seed)
     blind = [r.without_ground_truth() for r in recordings]  # inference never sees θ
     exact = make_method("exact", scenario)
     learned_traces = run_batch(make_method("learned", scenario, bank=bank), blind)
@@ -88,12 +82,7 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="rescue")
-    parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
-    parser.add_argument("--episodes", type=int, default=5, help="planner recordings per θ")
-    parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
-    args = parser.parse_args()
+    args = diagnostic_parser(__doc__).parse_args()
     scenario = load_scenario(args.scenario)
     r = misses(scenario, args.bank, args.episodes, args.seed)
     lp, le = r["log_pi"], r["log_pi_exact"]

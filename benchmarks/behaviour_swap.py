@@ -19,10 +19,7 @@ Usage: python benchmarks/behaviour_swap.py --scenario FILE --bank DIR [--episode
 
 from __future__ import annotations
 
-import argparse
-import tempfile
 from dataclasses import replace
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -31,8 +28,8 @@ import torch
 from inference import run_batch
 from inference.engine import observation_indices
 from inference.methods import make_method
-from learned_quality import mean_p_true
-from recorder import load_scenario, make_agent, read, record, topics
+from learned_quality import diagnostic_parser, mean_p_true, planner_recordings
+from recorder import load_scenario, topics
 
 ROWS = ("learned", "every", "true", "others", "uniform")
 
@@ -87,10 +84,7 @@ def swapped_posteriors(learned, exact, recordings, rows: str) -> list[np.ndarray
 
 def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int) -> dict:
     """Mean P(true θ) over steps 1..horizon: ``exact``, ``trajectory-pi`` and each of ROWS."""
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
-                       Path(tmp), {})
-        recordings = [read(p) for p in paths]
+    recordings = planner_recordings(scenario, episodes, seed)
     blind = [r.without_ground_truth() for r in recordings]  # the methods never see θ
 
     def score(posteriors):
@@ -109,12 +103,7 @@ def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int) -> dict
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="rescue")
-    parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
-    parser.add_argument("--episodes", type=int, default=5, help="planner recordings per θ")
-    parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
-    args = parser.parse_args()
+    args = diagnostic_parser(__doc__).parse_args()
     r = behaviour_swap(load_scenario(args.scenario), args.bank, args.episodes, args.seed)
     print(f"{r['recordings']} recordings; mean P(true θ) over steps 1..horizon, and of exact's ({r['exact']:.4f}):")
     print(f"  learned (run_batch)          {r['learned_run_batch']:.4f}  {r['learned_run_batch'] / r['exact']:.3f}")

@@ -22,6 +22,25 @@ from inference.methods import make_method
 from recorder import load_scenario, make_agent, read, record
 
 
+def planner_recordings(scenario, episodes: int, seed: int) -> list:
+    """``episodes`` fresh planner recordings of every θ, written to a temporary folder and read back (ground
+    truth kept, for scoring only)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
+                       Path(tmp), {})
+        return [read(p) for p in paths]
+
+
+def diagnostic_parser(doc: str) -> argparse.ArgumentParser:
+    """The options of the behaviour diagnostics: scenario, bank, planner recordings per θ, seed."""
+    parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenario", default="rescue")
+    parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
+    parser.add_argument("--episodes", type=int, default=5, help="planner recordings per θ")
+    parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
+    return parser
+
+
 def mean_p_true(traces, horizon: int) -> float:
     """Mean over steps 1..horizon of the average over recordings of P(true θ), carrying each
     finished episode's last posterior forward."""
