@@ -7,8 +7,8 @@ Inference marginalises the unobserved action, eq. (13): P(z_{k+1} | Z_0:k, θ) =
 
 - ``learned``: none (the learned method itself; checked against ``run_batch``);
 - ``every``: every θ (the learned predictor with the person's true behaviour model);
-- ``true``: the recording's true θ* only (what a perfect fit of θ*'s own behaviour would give);
-- ``others``: every θ but θ* (what a perfect fit of the competitors' behaviour on θ*'s histories would give);
+- ``true``: the recording's true θ* only (θ*'s own behaviour fitted perfectly, the competitors as learned);
+- ``others``: every θ but θ* (the competitors' behaviour on θ*'s histories fitted perfectly, θ*'s as learned);
 - ``uniform``: none of them, π = 1/4 for all (checked against ``trajectory-pi``).
 
 Ground truth chooses the rows, so this is a diagnostic, never an inference method. Prints mean P(true θ)

@@ -93,4 +93,4 @@ def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(resc
     assert r["recordings"] == rescue.n_theta
     assert np.isclose(r["learned"], r["learned_run_batch"], rtol=1e-6)
     assert np.isclose(r["uniform"], r["trajectory-pi"], rtol=1e-6)
-    assert r["every"] > r["learned"] > r["uniform"]  # measured 0.990 / 0.967 / 0.870 of exact at seed 20251213
+    assert r["every"] > r["learned"] > r["uniform"]  # measured 1.005 / 0.981 / 0.926 of exact
