@@ -23,63 +23,53 @@ from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
-import torch
 
 from inference import run_batch
-from inference.engine import observation_indices
 from inference.methods import make_method
 from learned_quality import diagnostic_parser, mean_p_true, planner_recordings
-from recorder import load_scenario, topics
+from recorder import load_scenario
 
 ROWS = ("learned", "every", "true", "others", "uniform")
 
 
-def swapped_posteriors(learned, exact, recordings, rows: str) -> list[np.ndarray]:
-    """The posterior [T+1, Θ] of each recording under the learned method with the π rows ``rows`` (one of
-    ROWS) taken from ``exact``; all recordings in one batch, sorted by length as the engine does."""
-    n_theta = learned.scenario.n_theta
-    order = np.argsort([-r.n_steps for r in recordings], kind="stable")
-    recs = [recordings[i] for i in order]
-    lengths = np.array([r.n_steps for r in recs])
-    z = np.zeros((len(recs), lengths.max() + 1), dtype=np.int64)
-    for i, r in enumerate(recs):
-        z[i, : r.n_steps + 1] = observation_indices(r, learned.scenario)
-    swap = {"learned": np.zeros((len(recs), n_theta), bool), "every": np.ones((len(recs), n_theta), bool),
-            "uniform": None}.get(rows)
-    if rows in ("true", "others"):
-        swap = np.zeros((len(recs), n_theta), bool)
-        swap[np.arange(len(recs)), [r.ground_truth.theta for r in recs]] = True
-        swap = swap if rows == "true" else ~swap
-    known = np.isin([r.end_reason for r in recs], (topics.TERMINATED, topics.TRUNCATED))
-    terminated = np.array([r.end_reason == topics.TERMINATED for r in recs])
+class Swapped:
+    """The learned method as a :class:`inference.engine.Method` whose π_θ rows ``rows`` [Θ] (bool) are the exact
+    filter's next-action prediction, or π = 1/4 everywhere for ``rows`` None. The engine replays it as it
+    does any method; the state carries both methods' states and the step's mixed π, computed once."""
 
-    ls, ll = learned.start(z[:, 0])
-    es, _ = exact.start(z[:, 0])
-    cum = np.zeros((z.shape[1], len(recs), n_theta))
-    cum[0] = ll
-    with torch.inference_mode():
-        for k in range(1, z.shape[1]):
-            live = int((lengths >= k).sum())
-            if live < ls.base.shape[2]:
-                ls, es = learned.select(ls, slice(0, live)), exact.select(es, slice(0, live))
-            p = learned.action_probs(ls)  # [R, Θ, A]
-            if swap is None:
-                p = np.full_like(p, 0.25)
-            elif swap.any():
-                p = np.where(swap[:live, :, None], exact.action_probs(es), p)
-            ls = replace(ls, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2))  # [Θ, R, A]
-            es, _ = exact.step(es, z[:live, k], None)
-            ls, ll = learned.step(ls, z[:live, k], None)
-            ends = np.flatnonzero((lengths[:live] == k) & known[:live])
-            if len(ends):
-                ll[ends] += learned.end(learned.select(ls, ends), terminated[ends])
-            cum[k, :live] = cum[k - 1, :live] + ll
-    out = [None] * len(recs)
-    for i, j in enumerate(order):
-        c = cum[: lengths[i] + 1, i]
-        p = np.exp(c - c.max(axis=1, keepdims=True))
-        out[j] = p / p.sum(axis=1, keepdims=True)
-    return out
+    name = "swapped"
+
+    def __init__(self, learned, exact, rows: np.ndarray | None):
+        self.learned, self.rows, self.scenario = learned, rows, learned.scenario
+        self.exact = exact if rows is not None and rows.any() else None  # not stepped where no row needs it
+        self.max_block = learned.max_block
+
+    def _with_pi(self, ls, es):
+        p = self.learned.action_probs(ls)  # [R, Θ, A]
+        if self.rows is None:
+            p = np.full_like(p, 0.25)
+        elif self.exact is not None:
+            p = np.where(self.rows[None, :, None], self.exact.action_probs(es), p)
+        return replace(ls, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2)), es, p  # log_pi [Θ, R, A]
+
+    def start(self, z0):
+        ls, ll = self.learned.start(z0)
+        return self._with_pi(ls, None if self.exact is None else self.exact.start(z0)[0]), ll
+
+    def step(self, state, z_next, action):
+        ls, es, _ = state
+        ls, ll = self.learned.step(ls, z_next, action)  # eq. (13) with the state's (mixed) log π
+        return self._with_pi(ls, None if es is None else self.exact.step(es, z_next, None)[0]), ll
+
+    def action_probs(self, state):
+        return state[2]
+
+    def end(self, state, terminated):
+        return self.learned.end(state[0], terminated)
+
+    def select(self, state, rows):
+        ls, es, p = state
+        return self.learned.select(ls, rows), None if es is None else self.exact.select(es, rows), p[rows]
 
 
 def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int) -> dict:
@@ -97,8 +87,20 @@ def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int) -> dict
            "learned_run_batch": score([t.posterior for t in run_batch(learned, blind)]),
            "trajectory-pi": score([t.posterior for t in run_batch(make_method("trajectory-pi", scenario, bank=bank),
                                                                           blind)])}
-    for rows in ROWS:
-        out[rows] = score(swapped_posteriors(learned, exact, recordings, rows))
+    n_theta = scenario.n_theta
+    fixed = {"learned": np.zeros(n_theta, bool), "every": np.ones(n_theta, bool), "uniform": None}
+    for rows in fixed:
+        out[rows] = score([t.posterior for t in run_batch(Swapped(learned, exact, fixed[rows]), blind)])
+    truth = np.array([r.ground_truth.theta for r in recordings])
+    for rows in ("true", "others"):  # the rows depend on each recording's θ*: one replay per θ*
+        posteriors = [None] * len(recordings)
+        for th in np.unique(truth):
+            mine = np.flatnonzero(truth == th)
+            swap = np.arange(n_theta) == th
+            traces = run_batch(Swapped(learned, exact, swap if rows == "true" else ~swap), [blind[i] for i in mine])
+            for i, t in zip(mine, traces):
+                posteriors[i] = t.posterior
+        out[rows] = score(posteriors)
     return out
 
 
