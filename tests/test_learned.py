@@ -286,6 +286,29 @@ def test_bank_round_trip(tiny_bank, tiny, tmp_path):
     assert bank.meta["thetas"] == again.meta["thetas"]
 
 
+def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
+    """``drqn_from`` takes a finished run's DRQN and fits only the predictors: with the same config the bank
+    is that run's, bit for bit; with other predictor settings only the predictors differ; a DRQN config that
+    differs, or a folder with no checkpoint, is refused naming the file and the field."""
+    config = preset("quick", seed=1, **MEMBERS)
+    base = load_bank(tiny_bank, tiny)
+    same = load_bank(train(tiny, tmp_path / "same", config, progress=False, drqn_from=tiny_bank), tiny)
+    for name in ("drqn", "predictor", "blind"):
+        for a, b in zip(getattr(base, name).state_dict().values(), getattr(same, name).state_dict().values(), strict=True):
+            assert torch.equal(a, b), name
+    assert same.meta["metrics"]["drqn_from"]["seed"] == 1
+    other = load_bank(train(tiny, tmp_path / "other", config.replace(predictor={"steps": 7}), progress=False,
+                            drqn_from=tiny_bank), tiny)
+    for a, b in zip(base.drqn.state_dict().values(), other.drqn.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert not all(torch.equal(a, b) for a, b in zip(base.predictor.state_dict().values(),
+                                                     other.predictor.state_dict().values(), strict=True))
+    with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
+        train(tiny, tmp_path / "x", config.replace(drqn={"lr": 1e-4}), progress=False, drqn_from=tiny_bank)
+    with pytest.raises(BankError, match="no checkpoint"):
+        train(tiny, tmp_path / "y", config, progress=False, drqn_from=tmp_path / "nothing")
+
+
 def test_bank_for_another_scenario_is_an_error(tiny_bank):
     """A bank trained on one scenario refuses another, naming bank.json and the scenario_sha256 field."""
     other = parse_scenario(TINY.replace("injury = 5.0", "injury = 6.0"), origin="other.toml")

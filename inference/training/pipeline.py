@@ -57,14 +57,22 @@ PHASES = ("drqn", "predictor", "blind")
 
 
 def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True,
-          members: Sequence[int] | None = None) -> Path:
+          members: Sequence[int] | None = None, drqn_from: Path | None = None) -> Path:
     """Train a bank for ``scenario`` into folder ``out`` (weights, bank.json, curves.parquet,
     checkpoint.pt). ``resume`` continues from ``out``'s checkpoint. ``members``: train only these θ
     (increasing θ indices) into a *part* of the bank (weights and ``part.json``) for
     :func:`~inference.training.groups.merge_parts`; each member comes out as in the whole bank.
-    Returns ``out``."""
+    ``drqn_from``: the folder of another run of ``config``'s DRQN (its ``drqn`` group resolved alike) that has
+    finished phase 1; its checkpoint's DRQN is taken as trained, so only the predictors are fitted (an
+    ablation of the prediction model on one behaviour model; with ``config`` unchanged the bank is that
+    run's, bit for bit). Returns ``out``."""
     with flush_denormal():
-        return _Run(scenario, Path(out), config, progress, members).run(resume)
+        run = _Run(scenario, Path(out), config, progress, members)
+        if drqn_from is not None:
+            if resume:
+                raise ValueError("drqn_from starts a run; it cannot resume one")
+            run.adopt_drqn(Path(drqn_from))
+        return run.run(resume)
 
 
 class _Run:
@@ -106,6 +114,7 @@ class _Run:
         self.beside = None  # that fit's future while it runs
         self.pool: ThreadPoolExecutor | None = None  # with two torch threads: the threads beside the main one
         self.split: _Split | None = None  # a fit split in θ halves while it runs (see fit)
+        self.drqn_source: dict | None = None  # where the DRQN came from when only the predictors are fitted
 
     def _members(self, rows: np.ndarray | None) -> np.ndarray:
         """The θ of this run at positions ``rows`` (None: all of them)."""
@@ -156,6 +165,27 @@ class _Run:
         self.done = {phase: int(ck["done"][phase]) for phase in PHASES}
         self.best = ck.get("best")
         self.elapsed0 = float(ck["elapsed_s"])
+
+    def adopt_drqn(self, folder: Path) -> None:
+        """Take the trained DRQN (and its target network) of the run in ``folder`` (see :func:`train`)."""
+        path = folder / CHECKPOINT_FILE
+        if not path.is_file():
+            raise BankError(f"{path}: no checkpoint to take the DRQN from")
+        ck = read_torch_checkpoint(path)
+        if ck.get("scenario_sha256") != self.scenario.sha256:
+            raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
+        if ck.get("config", {}).get("drqn") != self.resolved["drqn"]:
+            raise BankError(f"{path}: field 'config.drqn' differs from this run's DRQN config; only the "
+                            f"predictors' config may differ")
+        if ck["members"].tolist() != self.members.tolist():
+            raise BankError(f"{path}: field 'members' differs from this run's configurations")
+        if int(ck["done"]["predictor"]) == 0:  # the predictor's fit starts when phase 1 has ended
+            raise BankError(f"{path}: field 'done' shows phase 1 (the DRQN) unfinished; let that run reach its "
+                            f"predictors first")
+        self.drqn.load_state_dict(ck["drqn"])
+        self.target.load_state_dict(ck["target"])
+        self.done["drqn"] = int(ck["done"]["drqn"])
+        self.drqn_source = {"checkpoint": str(path), "seed": ck["config"].get("seed")}
 
     def _modules(self) -> dict:
         return {"drqn": self.drqn, "target": self.target, "predictor": self.predictor, "blind": self.blind,
@@ -242,6 +272,8 @@ class _Run:
                       train_config=self.resolved, per_theta=per_theta, train_time_s=self.elapsed())
             return self.out
         metrics = summarise(per_theta, self.members, self.config.drqn.min_return_ratio) | {"train_time_s": self.elapsed()}
+        if self.drqn_source is not None:
+            metrics["drqn_from"] = self.drqn_source
         save_bank(self.out, self.scenario, self.drqn, self.predictor, self.blind, eta=self.eta, xi=self.config.xi,
                   likelihood=self.config.likelihood, architecture=self.arch, train_config=self.resolved,
                   seed=self.config.seed, metrics=metrics)
