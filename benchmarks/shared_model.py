@@ -9,7 +9,12 @@ and ``learned`` and their ratio.
 
     python benchmarks/shared_model.py --model auto --out runs/bench/auto [--preset full] [--seed 0]
         [--scenario rescue] [--episodes 10] [--record-seed 20251213] [--demos N] [--set drqn.iterations=240 ...]
-        [--skip-train]
+        [--skip-train] [--drqn-from DIR]
+
+``--drqn-from DIR`` takes the trained DRQN of the run in DIR (its checkpoint; the DRQN config must be the
+same) and fits only the predictors: the prediction model's settings compared on one behaviour model, e.g.
+``--drqn-from runs/hundred --set predictor.steps=2400 --seed 1`` (the seed then draws the predictors'
+data and initial weights only).
 """
 
 from __future__ import annotations
@@ -53,6 +58,8 @@ def main() -> None:
     parser.add_argument("--set", nargs="*", default=[], metavar="GROUP.FIELD=VALUE",
                         help="config overrides on top of the preset, e.g. drqn.iterations=240 predictor.steps=200")
     parser.add_argument("--skip-train", action="store_true", help="evaluate the bank already in --out")
+    parser.add_argument("--drqn-from", type=Path, default=None,
+                        help="a finished run's folder: take its DRQN and fit only the predictors")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -66,8 +73,10 @@ def main() -> None:
         overrides.setdefault(group, {})[name] = json.loads(value)
     if not args.skip_train:
         t0 = time.perf_counter()
-        train(scenario, args.out, preset(args.preset, seed=args.seed, **overrides), progress=False)
-        print(f"trained {args.model} ({args.preset}, seed {args.seed}, overrides {args.set}) on {scenario.name} "
+        train(scenario, args.out, preset(args.preset, seed=args.seed, **overrides), progress=False,
+              drqn_from=args.drqn_from)
+        print(f"trained {args.model} ({args.preset}, seed {args.seed}, overrides {args.set}"
+              f"{f', DRQN of {args.drqn_from}' if args.drqn_from else ''}) on {scenario.name} "
               f"({scenario.n_theta} θ): {time.perf_counter() - t0:.0f} s wall")
     meta = json.loads((args.out / META_FILE).read_text())
     m = meta["metrics"]
