@@ -305,6 +305,8 @@ def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
                                                      other.predictor.state_dict().values(), strict=True))
     with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
         train(tiny, tmp_path / "x", config.replace(drqn={"lr": 1e-4}), progress=False, drqn_from=tiny_bank)
+    with pytest.raises(BankError, match="checkpoint.pt: field 'config.head_hidden'"):
+        train(tiny, tmp_path / "z", config.replace(head_hidden=8), progress=False, drqn_from=tiny_bank)
     with pytest.raises(BankError, match="no checkpoint"):
         train(tiny, tmp_path / "y", config, progress=False, drqn_from=tmp_path / "nothing")
 

@@ -172,11 +172,14 @@ class _Run:
         if not path.is_file():
             raise BankError(f"{path}: no checkpoint to take the DRQN from")
         ck = read_torch_checkpoint(path)
+        if ck.get("format") != CHECKPOINT_FORMAT:
+            raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept reads {CHECKPOINT_FORMAT}")
         if ck.get("scenario_sha256") != self.scenario.sha256:
             raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
-        if ck.get("config", {}).get("drqn") != self.resolved["drqn"]:
-            raise BankError(f"{path}: field 'config.drqn' differs from this run's DRQN config; only the "
-                            f"predictors' config may differ")
+        for name in ("drqn", "head_hidden"):  # what the DRQN's weights depend on
+            if ck["config"].get(name) != self.resolved[name]:
+                raise BankError(f"{path}: field 'config.{name}' differs from this run's; only the predictors' "
+                                f"config may differ")
         if ck["members"].tolist() != self.members.tolist():
             raise BankError(f"{path}: field 'members' differs from this run's configurations")
         if int(ck["done"]["predictor"]) == 0:  # the predictor's fit starts when phase 1 has ended
