@@ -66,11 +66,11 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
     finished phase 1; its checkpoint's DRQN is taken as trained, so only the predictors are fitted (an
     ablation of the prediction model on one behaviour model; with ``config`` unchanged the bank is that
     run's, bit for bit). Returns ``out``."""
+    if drqn_from is not None and resume:
+        raise ValueError("drqn_from starts a run; it cannot resume one")
     with flush_denormal():
         run = _Run(scenario, Path(out), config, progress, members)
         if drqn_from is not None:
-            if resume:
-                raise ValueError("drqn_from starts a run; it cannot resume one")
             run.adopt_drqn(Path(drqn_from))
         return run.run(resume)
 
@@ -141,17 +141,24 @@ class _Run:
 
     # ------------------------------------------------------------------------------- checkpoint
 
-    def _load(self) -> None:
-        path = self.out / CHECKPOINT_FILE
+    def _checkpoint(self, path: Path, purpose: str, why_format: str) -> dict:
+        """The checkpoint at ``path``, checked to exist, to be of this percept's format and to belong to this
+        run's scenario (a :class:`BankError` naming the file and the field; ``purpose`` and ``why_format`` say
+        what it was read for and why another format will not do)."""
         if not path.is_file():
-            raise BankError(f"{path}: no checkpoint to resume from")
+            raise BankError(f"{path}: no checkpoint {purpose}")
         ck = read_torch_checkpoint(path)
         if ck.get("format") != CHECKPOINT_FORMAT:
-            raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept resumes {CHECKPOINT_FORMAT}: "
-                            f"the checkpoint was written by an earlier percept whose training differs, so the run "
-                            f"cannot continue exactly; train anew without --resume")
+            raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept reads {CHECKPOINT_FORMAT}: "
+                            f"{why_format}")
         if ck.get("scenario_sha256") != self.scenario.sha256:
             raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
+        return ck
+
+    def _load(self) -> None:
+        path = self.out / CHECKPOINT_FILE
+        ck = self._checkpoint(path, "to resume from", "the checkpoint was written by an earlier percept whose "
+                              "training differs, so the run cannot continue exactly; train anew without --resume")
         if ck.get("config") != self.resolved:
             raise BankError(f"{path}: field 'config' differs from this run's config; resume with the same "
                             f"--preset and --seed")
@@ -169,13 +176,7 @@ class _Run:
     def adopt_drqn(self, folder: Path) -> None:
         """Take the trained DRQN (and its target network) of the run in ``folder`` (see :func:`train`)."""
         path = folder / CHECKPOINT_FILE
-        if not path.is_file():
-            raise BankError(f"{path}: no checkpoint to take the DRQN from")
-        ck = read_torch_checkpoint(path)
-        if ck.get("format") != CHECKPOINT_FORMAT:
-            raise BankError(f"{path}: field 'format' is {ck.get('format')!r}, this percept reads {CHECKPOINT_FORMAT}")
-        if ck.get("scenario_sha256") != self.scenario.sha256:
-            raise BankError(f"{path}: field 'scenario_sha256' belongs to another scenario than {self.scenario.name!r}")
+        ck = self._checkpoint(path, "to take the DRQN from", "its DRQN may differ from what this percept trains")
         for name in ("drqn", "head_hidden"):  # what the DRQN's weights depend on
             if ck["config"].get(name) != self.resolved[name]:
                 raise BankError(f"{path}: field 'config.{name}' differs from this run's; only the predictors' "
