@@ -173,14 +173,28 @@ class ExactMethod:
         r, k, n_theta, n_masks = alpha.shape
         mass = alpha.sum(axis=1)  # [R, Θ, M]
         c = mass @ self._ones  # [R, Θ]
+        # a mass so small that its inverse overflows (a denormal: an observed action the model all but rules
+        # out) is normalised apart, in float64, after the products; the others take the fast path
+        ok = c > 0
+        tiny = None
+        if c.min() < 1.0 / np.finfo(c.dtype).max:  # rare: one reduction on the fast path
+            small = ok & (c < 1.0 / np.finfo(c.dtype).max)
+            ri, ti = np.nonzero(small)
+            if len(ri):
+                tiny = alpha[ri, :, ti].astype(np.float64)  # [n, K, M]
+                ok &= ~small
         with np.errstate(divide="ignore"):
             # 1 / c repeated over M, so that the products run over contiguous Θ·M rows, not 4 at a time
-            inv = np.repeat(1.0 / np.where(c > 0, c, np.inf), n_masks, axis=1)  # [R, Θ·M]
+            inv = np.repeat(1.0 / np.where(ok, c, np.inf), n_masks, axis=1)  # [R, Θ·M]
             ll = np.log(c, dtype=np.float64)  # [R, Θ]
         flat = alpha.reshape(r, k, n_theta * n_masks)
         flat *= inv[:, None]
         flat = mass.reshape(r, n_theta * n_masks)
         flat *= inv
+        if tiny is not None:
+            tiny /= tiny.sum(axis=(1, 2), keepdims=True)
+            alpha[ri, :, ti] = tiny
+            mass[ri, ti] = tiny.sum(axis=1)
         return ExactState(alpha, z, mass), ll
 
     def _terminal(self, state: ExactState) -> np.ndarray:

@@ -175,3 +175,20 @@ def test_float32_equals_float64(rescue, rescue_recordings, behaviour, use_action
         assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
         assert np.allclose(a.theta_action_probs[:-1], b.theta_action_probs[:-1], atol=1e-5, rtol=0)
         assert np.allclose(a.log_evidence, b.log_evidence, atol=1e-4, rtol=0)
+
+
+def test_an_all_but_ruled_out_action_keeps_the_posterior_finite(rescue, tmp_path):
+    """A random agent's actions observed under a near-greedy person (η 60): some steps' likelihood under
+    a θ is a float32 denormal, whose inverse overflows. The filter normalises those apart and still gives
+    the float64 filter's posteriors (measured 4.5e-7; before, 30 of the 64 posteriors held NaN)."""
+    from recorder import make_agent, record
+
+    paths = record(rescue, make_agent("random", rescue), list(range(rescue.n_theta)), 2, 5, tmp_path, {"test": True})
+    eps = [read(p) for p in paths]
+    with np.errstate(over="raise", invalid="raise"):
+        f32 = run_batch(ExactMethod(rescue, eta=60.0), eps, use_actions=True)
+    f64 = run_batch(ExactMethod(rescue, eta=60.0, dtype=np.float64), eps, use_actions=True)
+    for a, b in zip(f32, f64, strict=True):
+        assert np.isfinite(a.posterior).all()
+        assert np.allclose(a.posterior.sum(axis=1), 1.0, atol=1e-5)
+        assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
