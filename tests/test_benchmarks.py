@@ -83,7 +83,9 @@ def test_behaviour_misses_breaks_the_shipped_banks_misses_down(rescue):
 def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(rescue):
     """benchmarks/behaviour_swap.py on the shipped rescue bank: with no row swapped it is the learned
     method, with π uniform it is trajectory-pi (both from run_batch); the person's own behaviour model in
-    every row scores above the learned one, and uniform below it."""
+    every row scores above the learned one, and uniform below it. The exact prediction model with π
+    uniform is exact-blind, and with the person's behaviour model (eq. (13) with both halves exact) it is
+    within 1 % of the exact filter."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import numpy as np
 
@@ -94,3 +96,5 @@ def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(resc
     assert np.isclose(r["learned"], r["learned_run_batch"], rtol=1e-6)
     assert np.isclose(r["uniform"], r["trajectory-pi"], rtol=1e-6)
     assert r["every"] > r["learned"] > r["uniform"]  # measured 1.005 / 0.981 / 0.926 of exact
+    assert np.isclose(r["predictor-uniform"], r["exact-blind"], rtol=1e-4)
+    assert abs(r["factorised"] / r["exact"] - 1) < 0.01  # eq. (13) with both halves exact: measured 0.999
