@@ -56,7 +56,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10, help="fresh planner recordings per θ")
     parser.add_argument("--record-seed", type=int, default=20251213, help="seed of the fresh recordings")
     parser.add_argument("--set", nargs="*", default=[], metavar="GROUP.FIELD=VALUE",
-                        help="config overrides on top of the preset, e.g. drqn.iterations=240 predictor.steps=200")
+                        help="config overrides on top of the preset, JSON values or bare strings, e.g. "
+                             "drqn.iterations=240 predictor.steps=200 drqn.theta_weights=fc+q")
     parser.add_argument("--skip-train", action="store_true", help="evaluate the bank already in --out")
     parser.add_argument("--drqn-from", type=Path, default=None,
                         help="a finished run's folder: take its DRQN and fit only the predictors")
@@ -70,7 +71,11 @@ def main() -> None:
     for item in args.set:
         key, value = item.split("=", 1)
         group, name = key.split(".")
-        overrides.setdefault(group, {})[name] = json.loads(value)
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:  # a bare string, e.g. drqn.theta_weights=fc+q
+            parsed = value
+        overrides.setdefault(group, {})[name] = parsed
     if not args.skip_train:
         t0 = time.perf_counter()
         train(scenario, args.out, preset(args.preset, seed=args.seed, **overrides), progress=False,
