@@ -173,20 +173,18 @@ class ExactMethod:
         r, k, n_theta, n_masks = alpha.shape
         mass = alpha.sum(axis=1)  # [R, Θ, M]
         c = mass @ self._ones  # [R, Θ]
-        # a mass so small that its inverse overflows (a denormal: an observed action the model all but rules
-        # out) is normalised apart, in float64, after the products; the others take the fast path
-        ok = c > 0
-        tiny = None
-        if c.min() < 1.0 / np.finfo(c.dtype).max:  # rare: one reduction on the fast path
-            small = ok & (c < 1.0 / np.finfo(c.dtype).max)
-            ri, ti = np.nonzero(small)
-            if len(ri):
-                tiny = alpha[ri, :, ti].astype(np.float64)  # [n, K, M]
-                ok &= ~small
-        with np.errstate(divide="ignore"):
-            # 1 / c repeated over M, so that the products run over contiguous Θ·M rows, not 4 at a time
-            inv = np.repeat(1.0 / np.where(ok, c, np.inf), n_masks, axis=1)  # [R, Θ·M]
+        with np.errstate(divide="ignore", over="ignore"):
+            inv = 1.0 / np.where(c > 0, c, np.inf)  # [R, Θ]
             ll = np.log(c, dtype=np.float64)  # [R, Θ]
+        # a mass so small that its inverse overflows (a float32 denormal: an observed action the model all but
+        # rules out) is normalised apart, in float64, after the products; the check is one reduction
+        tiny = None
+        if inv.max() == np.inf:
+            ri, ti = np.nonzero(np.isinf(inv))
+            tiny = alpha[ri, :, ti].astype(np.float64)  # [n, K, M]
+            inv[ri, ti] = 0.0
+        # 1 / c repeated over M, so that the products run over contiguous Θ·M rows, not 4 at a time
+        inv = np.repeat(inv, n_masks, axis=1)  # [R, Θ·M]
         flat = alpha.reshape(r, k, n_theta * n_masks)
         flat *= inv[:, None]
         flat = mass.reshape(r, n_theta * n_masks)
