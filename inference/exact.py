@@ -179,7 +179,7 @@ class ExactMethod:
         # a mass so small that its inverse overflows (a float32 denormal: an observed action the model all but
         # rules out) is normalised apart, in float64, after the products; the check is one reduction
         tiny = None
-        if inv.max() == np.inf:
+        if inv.size and inv.max() == np.inf:  # (no recordings: nothing to check)
             ri, ti = np.nonzero(np.isinf(inv))
             tiny = alpha[ri, :, ti].astype(np.float64)  # [n, K, M]
             inv[ri, ti] = 0.0

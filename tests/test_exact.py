@@ -192,3 +192,5 @@ def test_an_all_but_ruled_out_action_keeps_the_posterior_finite(rescue, tmp_path
         assert np.isfinite(a.posterior).all()
         assert np.allclose(a.posterior.sum(axis=1), 1.0, atol=1e-5)
         assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
+    state, ll = ExactMethod(rescue).start(np.array([], dtype=np.int64))  # no recordings: empty, as before the check
+    assert ll.shape == (0, rescue.n_theta) and state.alpha.shape[0] == 0
