@@ -112,7 +112,8 @@ class ExactPrediction:
         if action is not None:  # the action observed: its own term alone
             ll = np.where(np.arange(len(steps))[:, None, None] == np.asarray(action)[None, :, None], ll, -np.inf)
         # the terms' weights π_θ(a) P(z' | Z, a, θ) in float64, scaled by their largest and normalised, so that
-        # the mixed belief's mass is near 1 (a float32 mass near the underflow limit has no finite inverse)
+        # the mixed float32 belief's mass is near 1 (a clipped π of 1e-30 would leave it far below, with
+        # float32's precision lost on the way)
         log_w = np.log(np.clip(pi.transpose(2, 0, 1), 1e-30, None)) + ll
         top = log_w.max(axis=0)  # [R, Θ]
         finite = np.isfinite(top)
