@@ -113,45 +113,6 @@ def test_shortfall_gets_more_training(tiny, tmp_path):
     assert meta["metrics"]["short_thetas"] == np.flatnonzero(ratio < 0.9).tolist()
 
 
-def test_cross_episodes_act_in_each_maze_by_another_thetas_network(tiny):
-    """drqn.cross_episodes' agent: each θ's maze is acted in by the network of another θ (a random cycle
-    per iteration, the same for a seed), so its episodes are those of that network's own agent moved into
-    the maze, and not the maze's own agent's."""
-    from inference.learned import DrqnAgent
-    from inference.training.config import cross_labels
-    from inference.training.episodes import run_episodes
-
-    members = np.array([0, 2, 3, 5])
-    drqn = DRQN(tiny.n_theta, tiny.world.n_free, seed=4)
-    served = take_members(drqn, torch.from_numpy(members))  # rows in members' order, as a shared DRQN serving them
-    for step in range(5):
-        labels = cross_labels(members, 7, (1,), step)
-        assert sorted(labels.tolist()) == members.tolist() and (labels != members).all()
-        assert np.array_equal(labels, cross_labels(members, 7, (1,), step))
-    assert len({tuple(cross_labels(members, 7, (1,), s)) for s in range(8)}) > 1
-    labels = cross_labels(members, 7, (1,), 0)
-    acting = np.array([members[labels == t][0] for t in members])  # the network that acts in each maze
-    roll = lambda agent: run_episodes(tiny, agent, 3, 0, 11, members=members)  # noqa: E731
-    cross = roll(DrqnAgent(tiny, model=served, members=labels, mode="greedy"))
-    moved = roll(DrqnAgent(tiny, model=take_members(drqn, torch.from_numpy(acting)), members=members, mode="greedy"))
-    own = roll(DrqnAgent(tiny, model=served, members=members, mode="greedy"))
-    assert np.array_equal(cross.actions, moved.actions) and np.array_equal(cross.z, moved.z)
-    assert not np.array_equal(cross.actions, own.actions)
-
-
-def test_lambda_schedule():
-    """drqn.lam_end: λ moves linearly from lam to lam_end over lam_decay_frac of the iterations, then stays;
-    without it (< 0) λ is lam throughout; a lam_end above 1 is an error."""
-    from inference.training.config import DRQNConfig, TrainConfig
-
-    c = DRQNConfig(iterations=100, lam=0.9, lam_end=0.1, lam_decay_frac=0.5)
-    assert [round(c.lam_at(i), 6) for i in (0, 25, 50, 99)] == [0.9, 0.5, 0.1, 0.1]
-    assert round(c.lam_at(10, length=40), 6) == 0.5  # an extra round's own schedule
-    assert DRQNConfig(iterations=100, lam=0.9).lam_at(80) == 0.9
-    with pytest.raises(ValueError, match="drqn.lam_end"):
-        TrainConfig(drqn=DRQNConfig(lam_end=1.5))
-
-
 def test_member_draws_and_initial_values_depend_on_theta_alone():
     """A member's random numbers and initial weights are the same in any group of θ: a subset's
     draws and ensembles equal the whole's rows."""

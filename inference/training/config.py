@@ -58,10 +58,6 @@ class DRQNConfig:
     """most derived iterations"""
     collect_episodes: int = 2
     """episodes per θ collected each iteration (all θ in lockstep)"""
-    cross_episodes: int = 0
-    """more episodes per θ collected each iteration in θ's maze by another θ's ε-greedy policy (a fresh
-    derangement of the iteration's θ): inference reads every π_θ' on the true θ*'s histories, which θ''s
-    own policy seldom makes (0: none)"""
     pretrain_episodes: int = 0
     """planner episodes per θ that seed the replay before the first iteration (0: none)"""
     pretrain_steps: int = 500
@@ -99,12 +95,7 @@ class DRQNConfig:
     lr: float = 3e-3
     """Adam learning rate"""
     lam: float = 0.97
-    """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets), at the start of the iterations"""
-    lam_end: float = -1.0
-    """λ after the decay (< 0: ``lam`` throughout). Peng's Q(λ) does not correct for the replayed episodes'
-    own actions, so a high λ fits Q to the returns of the ε-greedy policies that collected them"""
-    lam_decay_frac: float = 0.5
-    """fraction of the iterations over which λ moves linearly from ``lam`` to ``lam_end``"""
+    """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
     eps_start: float = 0.3
@@ -125,14 +116,6 @@ class DRQNConfig:
     def replay_batch(self) -> int:
         """Replayed episodes per θ per gradient step of this kind of DRQN."""
         return self.shared_batch_episodes if self.model == "shared" else self.batch_episodes
-
-    def lam_at(self, iteration: int, length: int | None = None) -> float:
-        """λ at ``iteration`` of a schedule of ``length`` iterations (default ``iterations``): linear from
-        ``lam`` to ``lam_end`` over the decay, then flat (``lam`` throughout when ``lam_end`` < 0)."""
-        if self.lam_end < 0:
-            return self.lam
-        frac = min(1.0, iteration / max(1.0, self.lam_decay_frac * (length or self.iterations)))
-        return self.lam + frac * (self.lam_end - self.lam)
 
     def epsilon(self, iteration: int, length: int | None = None) -> float:
         """ε at ``iteration`` of a schedule of ``length`` iterations (default ``iterations``): linear
@@ -243,8 +226,7 @@ class TrainConfig:
             for name in names:
                 if getattr(getattr(self, group), name) < 1:
                     raise ValueError(f"{group}.{name} must be at least 1")
-        for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "cross_episodes",
-                     "extra_rounds"):
+        for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "extra_rounds"):
             if getattr(self.drqn, name) < 0:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
@@ -257,8 +239,6 @@ class TrainConfig:
                 raise ValueError(f"{group}.model must be one of {', '.join(kinds)}, got {getattr(self, group).model!r}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
-        if self.drqn.lam_end > 1.0:
-            raise ValueError(f"drqn.lam_end must be in [0, 1] (or < 0: no decay), got {self.drqn.lam_end}")
         if self.eta is not None and self.eta < 0:
             raise ValueError("eta must be non-negative")
         if self.blind.agent not in BLIND_AGENTS:
@@ -345,17 +325,6 @@ def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], 
     epoch, at = divmod(step, per_epoch)
     order = np.random.default_rng([int(seed), *key, epoch]).permutation(n_theta)
     return np.sort(np.array_split(order, per_epoch)[at])
-
-
-def cross_labels(members: np.ndarray, seed: int, key: tuple[int, ...], step: int) -> np.ndarray:
-    """The θ labels under which a DRQN agent serving ``members`` (in that order) acts, so that each θ's maze
-    is acted in by another θ's network: ``members`` in a random cycle drawn per step of a phase (``key``),
-    network ``labels⁻¹(t)`` acting in θ t's maze. Needs two members or more (no θ acts by its own)."""
-    members = np.asarray(members)
-    order = np.random.default_rng([int(seed), *key, step]).permutation(len(members))
-    labels = np.empty_like(members)
-    labels[np.roll(order, 1)] = members[order]  # the network of members[order[i - 1]] acts in members[order[i]]'s maze
-    return labels
 
 
 def data_episodes(n_theta: int, config: PredictorConfig, episodes: int) -> int:

@@ -41,7 +41,7 @@ from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal, take_members, torch_threads
 from ..shared import build_bank_models, is_shared, serving
 from . import episodes as E
-from .config import TrainConfig, architecture, cross_labels, data_episodes, resolve, resolved_config, theta_rows
+from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts
@@ -358,24 +358,12 @@ class _Run:
                         None if restart is None else restart[1] + 1, rows)  # the replayed prefix is counted once
         if "restarts" in self.exploration:
             self.archive.add(episodes, self.max_cut, rows)
-        if cfg.cross_episodes and len(self._members(rows)) > 1:
-            cross = self.episodes(self._cross_agent(it, rows, eps), cfg.cross_episodes,
-                                  E.CROSS + it * cfg.cross_episodes, rows=rows)
-            self.replay.add(cross, rows)
-            self.counts.add(cross.pos, cross.rescued, cross.length, None, rows)
         if cfg.demo_episodes:
             self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes, rows=rows), rows)
         beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
         bonus = partial(self.counts.bonus, scale=beta, episodic=cfg.bonus_episodic, rows=rows) if beta > 0 else None
-        lam = cfg.lam_at(at, length)
-        losses = np.mean([self.learner.step(self.replay, draws, bonus, rows, lam) for _ in range(cfg.grad_steps)], axis=0)
+        losses = np.mean([self.learner.step(self.replay, draws, bonus, rows) for _ in range(cfg.grad_steps)], axis=0)
         return episodes.returns().mean(1), losses, eps
-
-    def _cross_agent(self, it: int, rows: np.ndarray | None, eps: float) -> DrqnAgent:
-        """The ε-greedy DRQN agent of iteration ``it`` that acts in each θ's maze by another θ's network
-        (:func:`.config.cross_labels`)."""
-        labels = cross_labels(self._members(rows), self.config.seed, (1, E.CROSS >> 40), it)
-        return DrqnAgent(self.scenario, model=self.drqn, members=labels, mode="epsilon", epsilon=eps)
 
     def _per_theta(self, values: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
         """Per-θ values of a step [Θ] from those of its ``rows`` (NaN for the θ it did not train)."""

@@ -45,12 +45,10 @@ class QLearner:
         self.drqn, self.target, self.config, self.gamma = drqn, target, config, gamma
         self.opt = torch.optim.Adam(drqn.parameters(), lr=config.lr)
 
-    def step(self, replay: EpisodeStore, draws: MemberDraws, bonus=None, rows: np.ndarray | None = None,
-             lam: float | None = None) -> np.ndarray:
+    def step(self, replay: EpisodeStore, draws: MemberDraws, bonus=None, rows: np.ndarray | None = None) -> np.ndarray:
         """Returns the TD loss per θ [Θ] (of θ ``rows`` of the replay, default all: the networks then serve
         those θ). ``bonus(pos, rescued) -> [Θ, B, T]``: an exploration reward for arriving in each true
-        state of the episodes (``pos``/``rescued`` [Θ, B, T+1]), added to the rewards. ``lam``: the targets'
-        λ (default the config's ``lam``)."""
+        state of the episodes (``pos``/``rescued`` [Θ, B, T+1]), added to the rewards."""
         n = self.config.replay_batch
         n_success = round(self.config.success_share * n)
         if bonus is None:
@@ -60,7 +58,7 @@ class QLearner:
             valid = torch.arange(rewards.shape[-1]) < length[..., None]
             rewards = rewards + torch.where(valid, bonus(pos, rescued), 0.0)
             batch = (z, actions, rewards, length, terminated)
-        per_theta = td_loss(self.drqn, self.target, batch, self.gamma, self.config.lam if lam is None else lam)
+        per_theta = td_loss(self.drqn, self.target, batch, self.gamma, self.config.lam)
         self.opt.zero_grad(set_to_none=True)
         per_theta.sum().backward()
         self.opt.step()
