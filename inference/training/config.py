@@ -94,8 +94,11 @@ class DRQNConfig:
     """replay capacity in episodes per θ"""
     lr: float = 3e-3
     """Adam learning rate"""
-    lam: float = 0.97
-    """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets)"""
+    lam: float = 0.3
+    """λ of the Peng's Q(λ) Double-DQN targets (0: one-step targets). Peng's Q(λ) does not correct for the
+    replayed episodes' own actions, so a λ near 1 fits Q to the returns of the ε-greedy policies that
+    collected them: at 0.97 (the default before) the learned π_θ gave 12.9 % of the planner's actions on
+    ``hundred`` less than e^-3, at 0.3 4.9 %, and learned / exact went 0.619 → 0.681 (docs/learned.md)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
     eps_start: float = 0.3
