@@ -98,6 +98,16 @@ def test_quick_preset_learns_from_reward_alone(tmp_path):
     assert meta["metrics"]["short_thetas"] == [t for t, r in enumerate(meta["metrics"]["greedy_return_ratio"]) if r < 0.9]
 
 
+def test_return_ratio_where_the_planner_loses():
+    """The per-θ check's greedy / planner ratio is g / p for a positive planner return and, for a negative
+    one, 1 less the share of |p| the greedy policy loses: worse than the planner is below 1 either way."""
+    from inference.training.pipeline import return_ratio
+
+    greedy, planner = np.array([8.0, 10.0, -7.0, -1.0, -2.0]), np.array([10.0, 10.0, -2.0, -2.0, -2.0])
+    assert np.allclose(return_ratio(greedy, planner), [0.8, 1.0, -1.5, 1.5, 1.0])
+    assert (return_ratio(greedy, planner)[:2] == greedy[:2] / planner[:2]).all()
+
+
 def test_shortfall_gets_more_training(tiny, tmp_path):
     """θ whose greedy DRQN falls below 0.9 of the planner's return after the main iterations get an
     extra round (its iterations follow the main ones in the curves), and the bank lists those still short."""
