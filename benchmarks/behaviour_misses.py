@@ -15,7 +15,9 @@ action under θ* is the planner's likely action (probability > 0.5) under some o
 (against a random other action as the control), and how often the learned π under some θ' gives the
 planner's action more than 0.2: the DRQN has learned the behaviour but attached it to other θ. Last, how
 far the learned next-action prediction is from the exact one (total variation) under θ* and under the
-other configurations, whose DRQNs are read on histories of θ*, not of their own θ.
+other configurations, whose DRQNs are read on histories of θ*, not of their own θ; and the behaviour
+evidence for θ*, log π_θ*(a) - log mean_θ π_θ(a) per step, learned and exact (what the actions alone say
+for the true configuration against all of them).
 
 Usage: python benchmarks/behaviour_misses.py --scenario FILE --bank DIR [--episodes 5] [--seed 20251213]
 """
@@ -57,7 +59,8 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
     exact_traces = run_batch(exact, blind)
     rng, index = np.random.default_rng(seed), scenario.world.index_of
     cols = {k: [] for k in ("log_pi", "log_pi_exact", "m_sure", "on_reading", "right", "greedy_elsewhere",
-                            "random_elsewhere", "learned_elsewhere", "tv_true", "tv_other")}
+                            "random_elsewhere", "learned_elsewhere", "tv_true", "tv_other",
+                            "evidence", "evidence_exact")}
     for rec, lt, et in zip(recordings, learned_traces, exact_traces, strict=True):
         a, th = np.asarray(rec.actions), rec.ground_truth.theta
         k = np.arange(len(a))
@@ -78,6 +81,8 @@ def misses(scenario, bank: str | None, episodes: int, seed: int) -> dict:
         tv = 0.5 * np.abs(pl - pe).sum(-1)  # [K, Θ] total variation of learned and exact next-action predictions
         cols["tv_true"].append(tv[:, th])
         cols["tv_other"].append(np.delete(tv, th, axis=1).mean(1))
+        for name, p in (("evidence", pl), ("evidence_exact", pe)):  # log π_θ*(a) - log mean_θ π_θ(a)
+            cols[name].append(np.log(p[k, th, a] + 1e-12) - np.log(p[k, :, a].mean(-1) + 1e-12))
     return {name: np.concatenate(v) for name, v in cols.items()}
 
 
@@ -112,6 +117,8 @@ def main() -> None:
     print(f"    the learned π under some θ' gives the planner's action > 0.2: {np.mean(r['learned_elsewhere'][known]):.3f}")
     print(f"  total variation between the learned and the exact next-action prediction, mean over steps: under θ* "
           f"{r['tv_true'].mean():.3f}, under the other θ' (on θ*'s recordings) {r['tv_other'].mean():.3f}")
+    print(f"  behaviour evidence for θ*, mean over steps of log π_θ*(a) - log mean_θ π_θ(a): learned "
+          f"{r['evidence'].mean():+.3f} nats, exact {r['evidence_exact'].mean():+.3f}")
 
 
 if __name__ == "__main__":

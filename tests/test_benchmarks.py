@@ -78,6 +78,8 @@ def test_behaviour_misses_breaks_the_shipped_banks_misses_down(rescue):
     assert (r["on_reading"][r["right"]] > 0).all()  # the true cell is never ruled out by the filter
     assert np.mean(r["log_pi_exact"] < MISS) < 0.05  # the planner's own model (measured 0.020 at 5 per θ)
     assert np.mean(r["log_pi"] < MISS) < 0.15  # the shipped bank (measured 0.048)
+    # the actions alone favour the true θ, the planner's own model more than the learned (0.58 / 0.18 nats)
+    assert r["evidence_exact"].mean() > r["evidence"].mean() > 0
 
 
 def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(rescue):
