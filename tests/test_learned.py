@@ -244,6 +244,75 @@ def test_restart_replays_its_prefix():
     assert (k > 0).all() and (archive.cut.gather(1, reached[1] * scenario.world.n_free + reached[0]) == k).all()
 
 
+RELABEL = TINY_EXIT.replace('name = "tiny_exit"', 'name = "relabel"').replace(
+    "S1.\n.#2\n..H", "S....H\n.####.\n..1..2").replace('["wall", "empty"]', '["empty", "injury"]')
+
+
+def test_relabelled_copies_are_episodes_of_the_other_configuration():
+    """θ relabelling keeps the prefix of each episode that is equally likely under θ' step by step (moves
+    and readings), with θ''s rewards and end (recomputed here from the world's tables); it cuts a copy
+    only where θ and θ' differ beside the robot, or at an end; some copies keep a whole episode, some
+    are cut. The scattered add into the replay equals adding the copies one θ row at a time."""
+    from inference.training.episodes import Episodes, EpisodeStore, run_episodes
+    from inference.training.explore import relabel
+    from recorder.agents import PlannerAgent
+
+    scenario = parse_scenario(RELABEL, origin="relabel.toml")
+    world, n, b = scenario.world, scenario.n_theta, 8
+    ep = run_episodes(scenario, PlannerAgent(scenario, scenario.eta), b, 0, seed=3)
+    others = np.array([[t for t in range(n) if t != s] for s in range(n)])
+    targets = np.broadcast_to(others[:, None, :], (n, b, n - 1))
+    copies, dst = relabel(world, scenario.reward_exit, ep, np.arange(n), targets)
+    assert (dst == targets.reshape(-1)).all()
+    src, orig = np.repeat(np.arange(n), b * (n - 1)), np.repeat(np.arange(n * b), n - 1)
+    flat = lambda x: x.reshape(n * b, *x.shape[2:])  # noqa: E731
+
+    def beside(f: int) -> set[int]:
+        return {f} | {int(world.index_of[r, c]) for r, c in world.cells_rc[f] + np.array([[0, 1], [1, 0], [0, -1], [-1, 0]])
+                      if 0 <= r < world.index_of.shape[0] and 0 <= c < world.index_of.shape[1] and world.index_of[r, c] >= 0}
+
+    whole = cut = 0
+    for i in range(len(dst)):
+        s, d, o = int(src[i]), int(dst[i]), int(orig[i])
+        pos, z, act, length = flat(ep.pos)[o], flat(ep.z)[o], flat(ep.actions)[o], int(flat(ep.length)[o])
+        n_kept = int(copies.length[i])
+        assert (copies.z[i, :n_kept + 1] == z[:n_kept + 1]).all() and (copies.actions[i, :n_kept] == act[:n_kept]).all()
+        if n_kept == 0:
+            continue
+        assert world.obs_probs[s, pos[0], z[0]] == world.obs_probs[d, pos[0], z[0]]
+        rescued = 0
+        for k in range(n_kept):
+            p_move = [sum(world.move_probs[act[k], m] for m in range(4) if world.next_pos[t, pos[k], m] == pos[k + 1])
+                      for t in (s, d)]
+            p_obs = [world.obs_probs[t, pos[k + 1], z[k + 1]] for t in (s, d)]
+            assert p_move[0] == p_move[1] and p_obs[0] == p_obs[1], (s, d, k)
+            new = world.site_bit[d, pos[k + 1]] & ~rescued
+            rescued |= int(world.site_bit[d, pos[k + 1]])
+            end = pos[k + 1] == world.start and rescued == world.full_mask[d]
+            want = scenario.reward_step + scenario.reward_injury * (new != 0) + scenario.reward_exit * end
+            assert abs(copies.rewards[i, k] - want) < 1e-5, (s, d, k)
+            assert not end or k == n_kept - 1, (s, d, k)
+        assert bool(copies.terminated[i]) == bool(end)
+        if n_kept == length:
+            whole += 1
+        elif not end and n_kept < length - 1:  # cut where the layouts differ beside the robot
+            differ = {f for f in range(world.n_free) if world.wall[s, f] != world.wall[d, f]
+                      or world.site_bit[s, f] != world.site_bit[d, f]}
+            near = set().union(*(beside(int(pos[k])) for k in (n_kept, n_kept + 1)))
+            assert differ & near, (s, d, n_kept)
+            cut += 1
+    assert whole > 0 and cut > 0
+
+    store, one_by_one = (EpisodeStore(n, 5, scenario.horizon, states=True) for _ in range(2))
+    store.add_to(copies, dst)
+    for t in range(n):
+        rows = np.flatnonzero(dst == t)
+        one_by_one.add(Episodes(*(getattr(copies, f)[rows][None] for f in
+                                  ("z", "actions", "rewards", "length", "terminated", "pos", "rescued"))), np.array([t]))
+    for key, value in store.state_dict().items():
+        assert (value == one_by_one.state_dict()[key]).all(), key
+
+
 def test_episodic_bonus_matches_a_loop():
     """The count bonus β N^(-1/2) of arriving in each state, and its episodic form (first visit in the
     episode only), equal a plain loop over the steps."""

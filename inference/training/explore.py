@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from .draws import MemberDraws
+from .episodes import Episodes
 
 EXPLORATION_PARTS = ("count", "restarts")
 
@@ -147,3 +148,48 @@ class Archive:
     def load_state_dict(self, d: dict) -> None:
         for k, v in d.items():
             getattr(self, k).copy_(v)
+
+
+def relabel(world, reward_exit: float, ep, thetas: np.ndarray, targets: np.ndarray):
+    """θ relabelling: the longest prefix of each episode of θ that is equally an episode of another
+    configuration θ' (the simulator's true states show where the layouts could first tell them apart).
+
+    ``ep`` [R, B, ...] (with true states) are episodes of θ ``thetas`` [R]; ``targets`` [R, B, K] the θ'
+    of K copies of each. Transition k (state k, action k → state k+1, reward k, reading k+1) is drawn
+    alike under θ and θ' where θ' moves alike from state k's cell in every direction, puts the same
+    injury (or none) on state k+1's cell and gives its reading the same distribution as θ does (the
+    reading at step 0 too). A copy keeps the transitions before the first that is not, and ends where
+    θ' ends: at a θ' terminal state reached on the way (the exit reward then added) or, where θ ended
+    and θ' would not, one transition before. Copies are what inference asks of every π_θ': θ'
+    evaluated on histories of another configuration's behaviour, here with θ''s own returns.
+
+    Returns (the copies [P, ...] flattened over R · B · K, some with no transition, and their θ' [P])."""
+    r, b, k = targets.shape
+    src = np.broadcast_to(np.asarray(thetas)[:, None, None], targets.shape).reshape(-1)
+    dst = targets.reshape(-1)
+    take = lambda x: np.repeat(x.reshape(r * b, *x.shape[2:]), k, axis=0)  # noqa: E731  [P, ...]
+    pos, rescued, length = take(ep.pos), take(ep.rescued), take(ep.length)
+    n, t1 = pos.shape
+    p = np.arange(n)[:, None]
+    same_obs = (world.obs_probs[src[:, None], pos] == world.obs_probs[dst[:, None], pos]).all(-1)  # [P, T+1]
+    same_move = (world.next_pos[src[:, None], pos[:, :-1]] == world.next_pos[dst[:, None], pos[:, :-1]]).all(-1)
+    same_site = world.site_bit[src[:, None], pos[:, 1:]] == world.site_bit[dst[:, None], pos[:, 1:]]
+    ok = same_obs[:, :1] & same_move & same_site & same_obs[:, 1:]  # [P, T] transition k alike
+    steps = np.arange(t1 - 1)
+    ok &= steps < length[:, None]
+    kept = np.where(ok.all(1), t1 - 1, np.argmin(ok, axis=1))  # leading alike transitions
+    kept = np.minimum(kept, length)
+    # where θ' ends: its exit (the start with all its injuries rescued) reached at step k + 1 <= kept
+    ends = (pos[:, 1:] == world.start) & (rescued[:, 1:] == world.full_mask[dst][:, None]) & (steps < kept[:, None])
+    ended = ends.any(1)
+    kept = np.where(ended, np.argmax(ends, axis=1) + 1, kept)
+    orig_end = take(ep.terminated) & (kept == length) & ~ended  # θ ended there and θ' did not: drop that transition
+    kept = np.where(orig_end, kept - 1, kept)
+    rewards = take(ep.rewards).copy()
+    last = np.clip(kept - 1, 0, None)
+    was_end = take(ep.terminated) & (kept == length)
+    rewards[p[:, 0], last] += np.where(ended & ~was_end, reward_exit, 0.0)
+    mask = lambda x, extra: np.where(np.arange(x.shape[1]) < (kept + extra)[:, None], x, 0)  # noqa: E731
+    return Episodes(z=mask(take(ep.z), 1), actions=mask(take(ep.actions), 0),
+                    rewards=mask(rewards, 0).astype(np.float32), length=kept, terminated=ended,
+                    pos=mask(pos, 1), rescued=mask(rescued, 1)), dst

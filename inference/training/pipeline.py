@@ -22,6 +22,7 @@ per (phase, step, θ) in ``curves.parquet``.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -44,7 +45,7 @@ from . import episodes as E
 from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
-from .explore import Archive, VisitCounts, anneal, exploration_parts
+from .explore import Archive, VisitCounts, anneal, exploration_parts, relabel
 from .prediction import PredictorFit, predictor_losses
 from .rl import QLearner
 
@@ -358,12 +359,28 @@ class _Run:
                         None if restart is None else restart[1] + 1, rows)  # the replayed prefix is counted once
         if "restarts" in self.exploration:
             self.archive.add(episodes, self.max_cut, rows)
+        if cfg.relabel and len(self.members) > 1:
+            self._relabel(episodes, it, rows)
         if cfg.demo_episodes:
             self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes, rows=rows), rows)
         beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
         bonus = partial(self.counts.bonus, scale=beta, episodic=cfg.bonus_episodic, rows=rows) if beta > 0 else None
         losses = np.mean([self.learner.step(self.replay, draws, bonus, rows) for _ in range(cfg.grad_steps)], axis=0)
         return episodes.returns().mean(1), losses, eps
+
+    def _relabel(self, episodes: Episodes, it: int, rows: np.ndarray | None) -> None:
+        """Add this iteration's episodes (of θ ``rows``) relabelled to ``relabel`` other θ' each (drawn from
+        the members' own streams) into those θ''s replay."""
+        k, n = self.config.drqn.relabel, len(self.members)
+        r = np.arange(n) if rows is None else np.asarray(rows)
+        b = episodes.z.shape[1]
+        offset = 1 + self.draws(9, it, rows=rows).integers(n - 1, b * k).reshape(len(r), b, k)
+        targets = (r[:, None, None] + offset) % n  # positions among the members, never the episode's own
+        copies, dst = relabel(self.scenario.world, self.scenario.reward_exit, episodes, self.members[r],
+                              self.members[targets])
+        keep = copies.length > 0
+        copies = Episodes(*(getattr(copies, f.name)[keep] for f in dataclasses.fields(Episodes)))
+        self.replay.add_to(copies, np.searchsorted(self.members, dst[keep]))
 
     def _per_theta(self, values: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
         """Per-θ values of a step [Θ] from those of its ``rows`` (NaN for the θ it did not train)."""
