@@ -252,8 +252,8 @@ def test_relabelled_copies_are_episodes_of_the_other_configuration():
     """θ relabelling keeps the prefix of each episode that is equally likely under θ' step by step (moves
     and readings), with θ''s rewards and end (recomputed here from the world's tables); it cuts a copy
     only where θ and θ' differ beside the robot, or at an end; some copies keep a whole episode, some
-    are cut. The scattered add into the replay equals adding the copies one θ row at a time."""
-    from inference.training.episodes import Episodes, EpisodeStore, run_episodes
+    are cut (a cross restart replays such a prefix in θ''s maze, ``drqn.cross_restarts``)."""
+    from inference.training.episodes import run_episodes
     from inference.training.explore import relabel
     from recorder.agents import PlannerAgent
 
@@ -303,14 +303,39 @@ def test_relabelled_copies_are_episodes_of_the_other_configuration():
             cut += 1
     assert whole > 0 and cut > 0
 
-    store, one_by_one = (EpisodeStore(n, 5, scenario.horizon, states=True) for _ in range(2))
-    store.add_to(copies, dst)
+
+
+def test_cross_restarts_replay_another_thetas_episode_where_it_is_one_of_theirs(tmp_path):
+    """A cross restart of θ begins with the first steps of an episode stored under another θ_src, no more
+    than relabelling keeps (the prefix equally an episode of θ), and then goes on by the simulator in θ's maze."""
+    from inference.training.episodes import run_episodes
+    from inference.training.explore import relabel
+    from inference.training.pipeline import _Run
+    from recorder.agents import PlannerAgent
+
+    scenario = parse_scenario(RELABEL, origin="relabel.toml")
+    config = preset("quick", seed=1, drqn={"model": "members", "cross_restarts": 3, "iterations": 2})
+    run = _Run(scenario, tmp_path / "bank", config, progress=False)
+    planner = PlannerAgent(scenario, scenario.eta)
+    run.replay.add(run_episodes(scenario, planner, 4, 0, seed=5))
+    episodes, cut = run._cross_restarts(planner, it=0, rows=None)
+    n = scenario.n_theta
+    stored = run.replay.take(np.tile(np.arange(4), (n, 1)))
+    assert (cut > 0).any() and episodes.z.shape[:2] == (n, 3)
     for t in range(n):
-        rows = np.flatnonzero(dst == t)
-        one_by_one.add(Episodes(*(getattr(copies, f)[rows][None] for f in
-                                  ("z", "actions", "rewards", "length", "terminated", "pos", "rescued"))), np.array([t]))
-    for key, value in store.state_dict().items():
-        assert (value == one_by_one.state_dict()[key]).all(), key
+        for j in range(3):
+            c = int(cut[t, j])
+            same = [(s, b) for s in range(n) for b in range(4) if s != t
+                    and (stored.z[s, b, :c + 1] == episodes.z[t, j, :c + 1]).all()
+                    and (stored.actions[s, b, :c] == episodes.actions[t, j, :c]).all()
+                    and (stored.pos[s, b, :c + 1] == episodes.pos[t, j, :c + 1]).all()]
+            assert same, (t, j, c)
+            kept = [int(relabel(scenario.world, scenario.reward_exit,
+                                type(stored)(*(getattr(stored, f)[s:s + 1, b:b + 1] for f in
+                                               ("z", "actions", "rewards", "length", "terminated", "pos", "rescued"))),
+                                np.array([s]), np.array([[[t]]]))[0].length[0]) for s, b in same]
+            assert c <= max(kept), (t, j, c, kept)
+            assert episodes.length[t, j] > c or episodes.terminated[t, j]  # it went on in θ's maze
 
 
 def test_episodic_bonus_matches_a_loop():

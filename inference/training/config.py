@@ -81,12 +81,12 @@ class DRQNConfig:
     """fraction of the iterations over which that share anneals linearly to 0"""
     restart_power: float = 1.0
     """a restart's state is drawn with weight N^(-restart_power) of its visit count"""
-    relabel: int = 0
-    """θ relabelling (:func:`.explore.relabel`): copies of each collected episode into the replay of K other
-    configurations θ' drawn at random, each the longest prefix that is equally an episode of θ' (the
-    simulator's true states show where the layouts first differ), with θ''s returns: every θ' learns on
-    histories of the other configurations' behaviour, as inference evaluates it (0: none). A copy crosses θ,
-    so a run of θ groups (``members``) relabels only within its group"""
+    cross_restarts: int = 0
+    """episodes per θ per iteration begun from a stored episode of another configuration θ_src, replayed up to
+    where the two layouts could first tell them apart (the simulator's true states show where) and explored
+    on from there in θ's maze: θ learns what its layout makes of the other configurations' behaviour, the
+    histories on which inference reads π_θ (0: none). It crosses θ, so a run of θ groups (``members``)
+    draws θ_src within its group"""
     grad_steps: int = 4
     """gradient steps per iteration"""
     batch_episodes: int = 8

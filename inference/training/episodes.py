@@ -23,7 +23,7 @@ from recorder.rollout import Prefix, simulate
 from .draws import MemberDraws
 
 # first episode index of each kind of training data
-PRETRAIN, COLLECT, DEMO, PREDICTOR, BLIND, EVAL, CHECK = (k << 40 for k in range(1, 8))
+PRETRAIN, COLLECT, DEMO, PREDICTOR, BLIND, EVAL, CHECK, CROSS = (k << 40 for k in range(1, 9))
 ALIGN = 64
 """elements per member of a sampled batch's per-step tensors are a multiple of this (see :meth:`EpisodeStore.sample`)"""
 CHUNK_EPISODES = 64
@@ -114,29 +114,6 @@ class EpisodeStore:
             self.rescued[r, idx] = torch.from_numpy(ep.rescued.astype(np.int16))
         self.ptr[rows] = (self.ptr[rows] + n) % self.capacity
         self.size[rows] = np.minimum(self.size[rows] + n, self.capacity)
-
-    def add_to(self, ep: Episodes, rows: np.ndarray) -> None:
-        """Store episodes ``ep`` [P, ...] (flat), episode p into θ row ``rows[p]``, each row's over its
-        oldest in order (as :meth:`add` one row at a time)."""
-        rows = np.asarray(rows, dtype=np.int64)
-        if len(rows) == 0:
-            return
-        order = np.argsort(rows, kind="stable")
-        rows, ep = rows[order], Episodes(*(getattr(ep, f.name)[order] for f in dataclasses.fields(Episodes)))
-        count = np.bincount(rows, minlength=len(self.size))
-        rank = np.arange(len(rows)) - (np.cumsum(count) - count)[rows]  # position within its row
-        keep = rank >= count[rows] - self.capacity  # of more than capacity for a row, its last ones
-        rows, rank = rows[keep], rank[keep]
-        idx = torch.from_numpy((self.ptr[rows] + rank - (count[rows] - np.minimum(count[rows], self.capacity)))
-                               % self.capacity)
-        r = torch.from_numpy(rows)
-        for name, dtype in (("z", torch.int16), ("actions", torch.int8), ("rewards", None), ("length", None),
-                            ("terminated", None)) + ((("pos", torch.int16), ("rescued", torch.int16)) if self.states else ()):
-            value = torch.from_numpy(np.ascontiguousarray(getattr(ep, name)[keep]))
-            getattr(self, name)[r, idx] = value if dtype is None else value.to(dtype)
-        n = np.minimum(count, self.capacity)
-        self.ptr = (self.ptr + n) % self.capacity
-        self.size = np.minimum(self.size + n, self.capacity)
 
     def fill(self, scenario: Scenario, agent: Agent, first: int, seed: int,
              members: np.ndarray | None = None) -> EpisodeStore:

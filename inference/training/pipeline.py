@@ -359,8 +359,10 @@ class _Run:
                         None if restart is None else restart[1] + 1, rows)  # the replayed prefix is counted once
         if "restarts" in self.exploration:
             self.archive.add(episodes, self.max_cut, rows)
-        if cfg.relabel and len(self.members) > 1:
-            self._relabel(episodes, it, rows)
+        cross = self._cross_restarts(agent, it, rows) if cfg.cross_restarts and len(self.members) > 1 else None
+        if cross is not None:
+            self.replay.add(cross[0], rows)
+            self.counts.add(cross[0].pos, cross[0].rescued, cross[0].length, cross[1] + 1, rows)
         if cfg.demo_episodes:
             self.replay.add(self.episodes(planner, cfg.demo_episodes, E.DEMO + it * cfg.demo_episodes, rows=rows), rows)
         beta = anneal(cfg.bonus_scale, at, length, cfg.bonus_anneal_frac) if "count" in self.exploration else 0
@@ -368,19 +370,35 @@ class _Run:
         losses = np.mean([self.learner.step(self.replay, draws, bonus, rows) for _ in range(cfg.grad_steps)], axis=0)
         return episodes.returns().mean(1), losses, eps
 
-    def _relabel(self, episodes: Episodes, it: int, rows: np.ndarray | None) -> None:
-        """Add this iteration's episodes (of θ ``rows``) relabelled to ``relabel`` other θ' each (drawn from
-        the members' own streams) into those θ''s replay."""
-        k, n = self.config.drqn.relabel, len(self.members)
+    def _cross_restarts(self, agent, it: int, rows: np.ndarray | None) -> Episodes | None:
+        """``cross_restarts`` episodes per θ of ``rows`` begun from a stored episode of another θ_src, replayed
+        up to where the two layouts could first tell them apart (:func:`.explore.relabel`; one step less
+        where θ's exit came first) and explored on from there by ``agent`` in θ's own maze: θ then learns
+        what its layout makes of the other configurations' behaviour, the histories on which inference
+        reads π_θ. None where no other θ has stored an episode yet."""
+        k, n = self.config.drqn.cross_restarts, len(self.members)
         r = np.arange(n) if rows is None else np.asarray(rows)
-        b = episodes.z.shape[1]
-        offset = 1 + self.draws(9, it, rows=rows).integers(n - 1, b * k).reshape(len(r), b, k)
-        targets = (r[:, None, None] + offset) % n  # positions among the members, never the episode's own
-        copies, dst = relabel(self.scenario.world, self.scenario.reward_exit, episodes, self.members[r],
-                              self.members[targets])
-        keep = copies.length > 0
-        copies = Episodes(*(getattr(copies, f.name)[keep] for f in dataclasses.fields(Episodes)))
-        self.replay.add_to(copies, np.searchsorted(self.members, dst[keep]))
+        stored = np.flatnonzero(self.replay.size > 0)
+        if len(stored) < 2:
+            return None
+        draws = self.draws(9, it, rows=rows)
+        src = stored[draws.integers(len(stored), k)]  # [R, k], positions among the members
+        src = np.where(src == r[:, None], stored[(np.searchsorted(stored, src) + 1) % len(stored)], src)
+        idx = (draws.random(k) * self.replay.size[src]).astype(np.int64)
+        t = torch.from_numpy
+        ints = lambda x: x[t(src), t(idx)].long().numpy()  # noqa: E731
+        ep = Episodes(z=ints(self.replay.z), actions=ints(self.replay.actions),
+                      rewards=self.replay.rewards[t(src), t(idx)].numpy(), length=ints(self.replay.length),
+                      terminated=self.replay.terminated[t(src), t(idx)].numpy(), pos=ints(self.replay.pos),
+                      rescued=ints(self.replay.rescued))
+        flat = lambda x: x.reshape(len(r) * k, 1, *x.shape[2:])  # noqa: E731  one source episode per row of relabel
+        prefix, _ = relabel(self.scenario.world, self.scenario.reward_exit,
+                            Episodes(*(flat(getattr(ep, f.name)) for f in dataclasses.fields(Episodes))),
+                            self.members[src].reshape(-1), np.repeat(self.members[r], k)[:, None, None])
+        cut = np.minimum(prefix.length - prefix.terminated, self.max_cut).clip(min=0).reshape(len(r), k)
+        shaped = Episodes(*(getattr(prefix, f.name).reshape(len(r), k, *getattr(prefix, f.name).shape[1:])
+                            for f in dataclasses.fields(Episodes)))
+        return self.episodes(agent, k, E.CROSS + it * k, (shaped, cut), rows), cut
 
     def _per_theta(self, values: np.ndarray, rows: np.ndarray | None) -> np.ndarray:
         """Per-θ values of a step [Θ] from those of its ``rows`` (NaN for the θ it did not train)."""
