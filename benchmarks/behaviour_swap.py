@@ -9,7 +9,12 @@ Inference marginalises the unobserved action, eq. (13): P(z_{k+1} | Z_0:k, θ) =
 - ``every``: every θ (the learned predictor with the person's true behaviour model);
 - ``true``: the recording's true θ* only (θ*'s own behaviour fitted perfectly, the competitors as learned);
 - ``others``: every θ but θ* (the competitors' behaviour on θ*'s histories fitted perfectly, θ*'s as learned);
-- ``uniform``: none of them, π = 1/4 for all (checked against ``trajectory-pi``).
+- ``uniform``: none of them, π = 1/4 for all (checked against ``trajectory-pi``);
+- ``tied``: the learned rows of the θ' whose exact next-action prediction is within total variation 0.1 of
+  θ*'s set to the learned θ*'s row (ties the learned model should not break: what over-differentiated
+  competitors cost);
+- ``sharp``: the rows of the θ' whose exact prediction is 0.3 or more from θ*'s set to exact (differences the
+  learned model should not blur: what under-differentiated competitors cost).
 
 And the other half, the prediction model (I) swapped: P(z_{k+1} | Z_0:k, a, θ) computed exactly (the forward
 pass of ``exact-blind``, which knows the maze, the noise and θ but not the behaviour), mixed by eq. (13) with π
@@ -40,7 +45,8 @@ from inference.methods import make_method
 from learned_quality import diagnostic_parser, mean_p_true, planner_recordings
 from recorder import load_scenario
 
-ROWS = ("learned", "every", "true", "others", "uniform")
+ROWS = ("learned", "every", "true", "others", "uniform", "tied", "sharp")
+TIED, SHARP = 0.1, 0.3  # total variation from θ*'s exact next-action prediction of the rows ``tied`` / ``sharp`` swap
 PREDICTOR_ROWS = ("predictor", "factorised", "predictor-uniform")
 
 
@@ -82,6 +88,25 @@ class Swapped:
     def select(self, state, rows):
         ls, es, p = state
         return self.learned.select(ls, rows), None if es is None else self.exact.select(es, rows), p[rows]
+
+
+class Compared(Swapped):
+    """:class:`Swapped` with the rows chosen per step by how far each θ's exact next-action prediction is
+    from the true θ*'s (a diagnostic that reads θ*): ``tied`` sets the learned rows within ``TIED`` of it
+    to the learned θ*'s row, ``sharp`` sets the rows ``SHARP`` or more from it to exact."""
+
+    def __init__(self, learned, exact, theta_star: int, mode: str):
+        super().__init__(learned, exact, np.ones(learned.scenario.n_theta, bool))
+        self.theta_star, self.mode = theta_star, mode
+
+    def _with_pi(self, ls, es):
+        pl, pe = self.learned.action_probs(ls), self.exact.action_probs(es)  # [R, Θ, A]
+        tv = 0.5 * np.abs(pe - pe[:, self.theta_star, None]).sum(-1, keepdims=True)
+        if self.mode == "tied":
+            p = np.where(tv < TIED, pl[:, self.theta_star, None], pl)
+        else:
+            p = np.where(tv >= SHARP, pe, pl)
+        return replace(ls, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2)), es, p
 
 
 class ExactPrediction:
@@ -162,12 +187,14 @@ def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int, theta_s
     for rows, pi in zip(PREDICTOR_ROWS, (learned, Swapped(learned, exact, fixed["every"]), Swapped(learned, exact, None))):
         out[rows] = score([t.posterior for t in run_batch(ExactPrediction(pi, scenario), blind)])
     truth = np.array([r.ground_truth.theta for r in recordings])
-    for rows in ("true", "others") if theta_star else ():  # the rows depend on each recording's θ*: one replay per θ*
+    for rows in ("true", "others", "tied", "sharp") if theta_star else ():  # rows by each recording's θ*: a replay per θ*
         posteriors = [None] * len(recordings)
         for th in np.unique(truth):
             mine = np.flatnonzero(truth == th)
             swap = np.arange(n_theta) == th
-            traces = run_batch(Swapped(learned, exact, swap if rows == "true" else ~swap), [blind[i] for i in mine])
+            method = (Compared(learned, exact, int(th), rows) if rows in ("tied", "sharp")
+                      else Swapped(learned, exact, swap if rows == "true" else ~swap))
+            traces = run_batch(method, [blind[i] for i in mine])
             for i, t in zip(mine, traces):
                 posteriors[i] = t.posterior
         out[rows] = score(posteriors)
@@ -185,7 +212,8 @@ def main() -> None:
     print(f"  learned (run_batch)          {r['learned_run_batch']:.4f}  {r['learned_run_batch'] / r['exact']:.3f}")
     print(f"  trajectory-pi (run_batch)    {r['trajectory-pi']:.4f}  {r['trajectory-pi'] / r['exact']:.3f}")
     for rows, label in zip(ROWS, ("no row swapped (learned)", "every θ's π exact", "θ*'s π exact",
-                                  "every other θ's π exact", "π uniform")):
+                                  "every other θ's π exact", "π uniform", f"ties kept (exact TV < {TIED:g})",
+                                  f"differences kept (TV >= {SHARP:g})")):
         if rows in r:
             print(f"  {label:<28} {r[rows]:.4f}  {r[rows] / r['exact']:.3f}")
     print("  the exact prediction model (I):")

@@ -100,3 +100,4 @@ def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(resc
     assert r["every"] > r["learned"] > r["uniform"]  # measured 1.005 / 0.981 / 0.926 of exact
     assert np.isclose(r["predictor-uniform"], r["exact-blind"], rtol=1e-4)
     assert abs(r["factorised"] / r["exact"] - 1) < 0.01  # eq. (13) with both halves exact: measured 0.999
+    assert r["sharp"] > r["learned"]  # the exact rows where they differ from θ*'s help
