@@ -32,6 +32,7 @@ from inference import run_batch
 from inference.bank import META_FILE
 from inference.methods import make_method
 from inference.training import demonstrations, networks, preset, train
+from inference.training.config import parse_overrides
 from inference.training.config import NETWORKS
 from recorder import load_scenario, make_agent, read, record
 
@@ -68,14 +69,8 @@ def main() -> None:
     overrides = networks(args.model)
     if args.demos is not None:
         overrides["drqn"] |= demonstrations(args.demos)
-    for item in args.set:
-        key, value = item.split("=", 1)
-        group, name = key.split(".")
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:  # a bare string, e.g. drqn.theta_weights=fc+q
-            parsed = value
-        overrides.setdefault(group, {})[name] = parsed
+    for group, fields in parse_overrides(args.set).items():
+        overrides.setdefault(group, {}).update(fields)
     if not args.skip_train:
         t0 = time.perf_counter()
         train(scenario, args.out, preset(args.preset, seed=args.seed, **overrides), progress=False,

@@ -473,19 +473,25 @@ def test_drqn_agent_records(tiny_bank, tiny, tmp_path):
     assert ep.agent == "drqn" and ep.n_steps >= 1 and ep.actions is not None
 
 
-def test_train_command_smoke(tmp_path):
+def test_train_command_smoke(tmp_path, capsys):
     """`percept train --preset quick` on a scenario file writes a loadable bank with its supervised
-    baseline, and the training curves to rerun on request."""
+    baseline, and the training curves to rerun on request; ``--set`` overrides reach bank.json, and a bad
+    one is an error naming it."""
     from percept.cli import main
 
     scenario_file = tmp_path / "tiny.toml"
     scenario_file.write_text(TINY)
     out, rrd = tmp_path / "bank", tmp_path / "curves.rrd"
+    for bad, why in (("drqn.lam=x", "drqn.lam must be of type float"), ("drqn.nope=1", "drqn has no field 'nope'"),
+                     ("drqn.model=members", "--networks")):
+        assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--set", bad]) == 2
+        assert why in capsys.readouterr().err
     assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2",
-                 "--rrd", str(rrd), "--demos", "1"]) == 0
+                 "--rrd", str(rrd), "--demos", "1", "--set", "drqn.cross_restarts=1", "predictor.steps=40"]) == 0
     meta = load_bank(out, parse_scenario(TINY)).meta
     assert meta["seed"] == 2 and meta["train_config"]["drqn"]["demo_episodes"] == 1
     assert meta["train_config"]["drqn"]["pretrain_episodes"] == 16
+    assert meta["train_config"]["drqn"]["cross_restarts"] == 1 and meta["train_config"]["predictor"]["steps"] == 40
     import rerun as rr
 
     paths = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream().to_chunks()}

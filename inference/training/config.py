@@ -8,6 +8,8 @@ group: ``{"drqn": {...}, "predictor": {...}, "blind": {...}, "schedule": {...}, 
 from __future__ import annotations
 
 import dataclasses
+import json
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -273,6 +275,36 @@ PRESETS: dict[str, TrainConfig] = {
                          schedule=Schedule(eval_episodes=8, checkpoint_every_s=20.0)),
     "full": TrainConfig(preset="full"),
 }
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """``GROUP.FIELD=VALUE`` strings (``percept train --set``) as :meth:`TrainConfig.replace` overrides, each
+    checked against the config's fields and their types; VALUE is JSON or a bare string
+    (``drqn.theta_weights=fc+q``). Raises ValueError naming the item."""
+    out: dict = {}
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for item in items:
+        key, eq, text = item.partition("=")
+        group, dot, name = key.partition(".")
+        if not eq or not dot:
+            raise ValueError(f"--set {item!r}: expected GROUP.FIELD=VALUE, e.g. drqn.cross_restarts=1")
+        groups = {n: getattr(sys.modules[__name__], str(f.type), None) for n, f in fields.items()}
+        groups = {n: c for n, c in groups.items() if dataclasses.is_dataclass(c)}
+        cls = groups.get(group)
+        if cls is None:
+            raise ValueError(f"--set {item!r}: unknown group {group!r} (one of {', '.join(groups)})")
+        kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+        if name not in kinds:
+            raise ValueError(f"--set {item!r}: {group} has no field {name!r} (its fields: {', '.join(kinds)})")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        want = {"int": int, "float": (int, float), "bool": bool, "str": str}.get(str(kinds[name]))
+        if want is not None and (not isinstance(value, want) or (want is not bool and isinstance(value, bool))):
+            raise ValueError(f"--set {item!r}: {group}.{name} must be of type {kinds[name]}, got {text!r}")
+        out.setdefault(group, {})[name] = float(value) if kinds[name] == "float" else value
+    return out
 
 
 def demonstrations(n: int) -> dict:

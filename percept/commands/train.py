@@ -41,6 +41,10 @@ class Config(ExecutorOptions):
     does not grow with the number of θ), the predictors per θ up to 64 configurations and shared beyond (with
     --groups, --executor ray or several banks: members); members: one DRQN and predictor pair per θ (θ groups
     can be trained apart); shared: one of each for every θ; shared-drqn: the DRQN shared, the predictors per θ"""
+    set: list[str] = field(default_factory=list)
+    """config overrides on top of the preset, GROUP.FIELD=VALUE (JSON values or bare strings), e.g.
+    drqn.cross_restarts=1 drqn.lam=0.5 predictor.steps=2400; the fields are those of bank.json's train_config,
+    which records them"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
     rrd: Path | None = None
@@ -81,6 +85,7 @@ def run(config: Config) -> int:
     from inference.bank import BankError, META_FILE
     from inference.supervised import is_trained_for, supervised_epochs, train_supervised_bank
     from inference.training import demonstrations, networks, preset
+    from inference.training.config import parse_overrides
     from recorder import load_scenario
 
     from ..cli import CommandError
@@ -108,6 +113,14 @@ def run(config: Config) -> int:
     overrides = networks(kind)
     if config.demos is not None:
         overrides["drqn"] |= demonstrations(config.demos)
+    try:
+        parsed = parse_overrides(config.set)
+        if {"drqn", "predictor"} & parsed.keys() and {"model"} & (parsed.get("drqn", {}).keys() | parsed.get("predictor", {}).keys()):
+            raise ValueError("--set drqn.model / predictor.model: choose the networks with --networks")
+        for group, fields in parsed.items():
+            overrides.setdefault(group, {}).update(fields)
+    except ValueError as e:
+        raise CommandError(str(e)) from None
     jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
                 preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
     try:
