@@ -370,12 +370,13 @@ class _Run:
         losses = np.mean([self.learner.step(self.replay, draws, bonus, rows) for _ in range(cfg.grad_steps)], axis=0)
         return episodes.returns().mean(1), losses, eps
 
-    def _cross_restarts(self, agent, it: int, rows: np.ndarray | None) -> Episodes | None:
+    def _cross_restarts(self, agent, it: int, rows: np.ndarray | None) -> tuple[Episodes, np.ndarray] | None:
         """``cross_restarts`` episodes per θ of ``rows`` begun from a stored episode of another θ_src, replayed
         up to where the two layouts could first tell them apart (:func:`.explore.relabel`; one step less
         where θ's exit came first) and explored on from there by ``agent`` in θ's own maze: θ then learns
         what its layout makes of the other configurations' behaviour, the histories on which inference
-        reads π_θ. None where no other θ has stored an episode yet."""
+        reads π_θ. Returns (the episodes [R, k, ...], their cuts [R, k]); None where no other θ has stored an
+        episode yet."""
         k, n = self.config.drqn.cross_restarts, len(self.members)
         r = np.arange(n) if rows is None else np.asarray(rows)
         stored = np.flatnonzero(self.replay.size > 0)
