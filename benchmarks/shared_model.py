@@ -32,8 +32,7 @@ from inference import run_batch
 from inference.bank import META_FILE
 from inference.methods import make_method
 from inference.training import demonstrations, networks, preset, train
-from inference.training.config import parse_overrides
-from inference.training.config import NETWORKS
+from inference.training.config import NETWORKS, parse_overrides
 from recorder import load_scenario, make_agent, read, record
 
 def mean_p_true(traces, horizon: int) -> float:
@@ -69,8 +68,7 @@ def main() -> None:
     overrides = networks(args.model)
     if args.demos is not None:
         overrides["drqn"] |= demonstrations(args.demos)
-    for group, fields in parse_overrides(args.set).items():
-        overrides.setdefault(group, {}).update(fields)
+    parse_overrides(args.set, into=overrides)
     if not args.skip_train:
         t0 = time.perf_counter()
         train(scenario, args.out, preset(args.preset, seed=args.seed, **overrides), progress=False,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
+import typing
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -277,33 +277,31 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """``GROUP.FIELD=VALUE`` strings (``percept train --set``) as :meth:`TrainConfig.replace` overrides, each
-    checked against the config's fields and their types; VALUE is JSON or a bare string
-    (``drqn.theta_weights=fc+q``). Raises ValueError naming the item."""
-    out: dict = {}
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+def parse_overrides(items: list[str], into: dict | None = None) -> dict:
+    """``GROUP.FIELD=VALUE`` strings (``percept train --set``) as :meth:`TrainConfig.replace` overrides, merged
+    into ``into`` (a new dict by default) and returned; each is checked against the config's fields and their
+    types; VALUE is JSON or a bare string (``drqn.theta_weights=fc+q``). Raises ValueError naming the item."""
+    out = {} if into is None else into
+    groups = {n: c for n, c in typing.get_type_hints(TrainConfig).items() if dataclasses.is_dataclass(c)}
     for item in items:
         key, eq, text = item.partition("=")
         group, dot, name = key.partition(".")
         if not eq or not dot:
             raise ValueError(f"--set {item!r}: expected GROUP.FIELD=VALUE, e.g. drqn.cross_restarts=1")
-        groups = {n: getattr(sys.modules[__name__], str(f.type), None) for n, f in fields.items()}
-        groups = {n: c for n, c in groups.items() if dataclasses.is_dataclass(c)}
-        cls = groups.get(group)
-        if cls is None:
+        if group not in groups:
             raise ValueError(f"--set {item!r}: unknown group {group!r} (one of {', '.join(groups)})")
-        kinds = {f.name: f.type for f in dataclasses.fields(cls)}
+        kinds = typing.get_type_hints(groups[group])
         if name not in kinds:
             raise ValueError(f"--set {item!r}: {group} has no field {name!r} (its fields: {', '.join(kinds)})")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:
             value = text
-        want = {"int": int, "float": (int, float), "bool": bool, "str": str}.get(str(kinds[name]))
-        if want is not None and (not isinstance(value, want) or (want is not bool and isinstance(value, bool))):
-            raise ValueError(f"--set {item!r}: {group}.{name} must be of type {kinds[name]}, got {text!r}")
-        out.setdefault(group, {})[name] = float(value) if kinds[name] == "float" else value
+        kind = kinds[name]
+        want = {int: int, float: (int, float), bool: bool, str: str}.get(kind)
+        if want is not None and (not isinstance(value, want) or (kind is not bool and isinstance(value, bool))):
+            raise ValueError(f"--set {item!r}: {group}.{name} must be of type {kind.__name__}, got {text!r}")
+        out.setdefault(group, {})[name] = float(value) if kind is float else value
     return out
 
 

@@ -157,9 +157,11 @@ class EpisodeStore:
             out += (steps(self.pos), steps(self.rescued))
         return out
 
-    def take(self, idx: np.ndarray) -> Episodes:
-        """Stored episodes ``idx`` [Θ, n] (per θ), with their true states (a store with ``states``)."""
-        rows, i = torch.arange(self.z.shape[0])[:, None], torch.from_numpy(idx)
+    def take(self, idx: np.ndarray, rows: np.ndarray | None = None) -> Episodes:
+        """Stored episodes ``idx`` [Θ, n] (per θ; or of θ rows ``rows``, the shape of ``idx``), with their true
+        states (a store with ``states``)."""
+        rows = torch.arange(self.z.shape[0])[:, None] if rows is None else torch.from_numpy(np.asarray(rows))
+        i = torch.from_numpy(idx)
         ints = lambda x: x[rows, i].long().numpy()  # noqa: E731
         return Episodes(z=ints(self.z), actions=ints(self.actions), rewards=self.rewards[rows, i].numpy(),
                         length=ints(self.length), terminated=self.terminated[rows, i].numpy(), pos=ints(self.pos),

@@ -183,11 +183,12 @@ def relabel(world, reward_exit: float, ep, thetas: np.ndarray, targets: np.ndarr
     ends = (pos[:, 1:] == world.start) & (rescued[:, 1:] == world.full_mask[dst][:, None]) & (steps < kept[:, None])
     ended = ends.any(1)
     kept = np.where(ended, np.argmax(ends, axis=1) + 1, kept)
-    orig_end = take(ep.terminated) & (kept == length) & ~ended  # θ ended there and θ' did not: drop that transition
+    terminated = take(ep.terminated)
+    orig_end = terminated & (kept == length) & ~ended  # θ ended there and θ' did not: drop that transition
     kept = np.where(orig_end, kept - 1, kept)
     rewards = take(ep.rewards).copy()
     last = np.clip(kept - 1, 0, None)
-    was_end = take(ep.terminated) & (kept == length)
+    was_end = terminated & (kept == length)
     rewards[p[:, 0], last] += np.where(ended & ~was_end, reward_exit, 0.0)
     mask = lambda x, extra: np.where(np.arange(x.shape[1]) < (kept + extra)[:, None], x, 0)  # noqa: E731
     return Episodes(z=mask(take(ep.z), 1), actions=mask(take(ep.actions), 0),

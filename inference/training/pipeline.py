@@ -385,13 +385,7 @@ class _Run:
         draws = self.draws(9, it, rows=rows)
         src = stored[draws.integers(len(stored), k)]  # [R, k], positions among the members
         src = np.where(src == r[:, None], stored[(np.searchsorted(stored, src) + 1) % len(stored)], src)
-        idx = (draws.random(k) * self.replay.size[src]).astype(np.int64)
-        t = torch.from_numpy
-        ints = lambda x: x[t(src), t(idx)].long().numpy()  # noqa: E731
-        ep = Episodes(z=ints(self.replay.z), actions=ints(self.replay.actions),
-                      rewards=self.replay.rewards[t(src), t(idx)].numpy(), length=ints(self.replay.length),
-                      terminated=self.replay.terminated[t(src), t(idx)].numpy(), pos=ints(self.replay.pos),
-                      rescued=ints(self.replay.rescued))
+        ep = self.replay.take((draws.random(k) * self.replay.size[src]).astype(np.int64), rows=src)
         flat = lambda x: x.reshape(len(r) * k, 1, *x.shape[2:])  # noqa: E731  one source episode per row of relabel
         prefix, _ = relabel(self.scenario.world, self.scenario.reward_exit,
                             Episodes(*(flat(getattr(ep, f.name)) for f in dataclasses.fields(Episodes))),

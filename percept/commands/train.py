@@ -115,12 +115,12 @@ def run(config: Config) -> int:
         overrides["drqn"] |= demonstrations(config.demos)
     try:
         parsed = parse_overrides(config.set)
-        if {"drqn", "predictor"} & parsed.keys() and {"model"} & (parsed.get("drqn", {}).keys() | parsed.get("predictor", {}).keys()):
+        if any("model" in parsed.get(group, {}) for group in ("drqn", "predictor")):
             raise ValueError("--set drqn.model / predictor.model: choose the networks with --networks")
-        for group, fields in parsed.items():
-            overrides.setdefault(group, {}).update(fields)
     except ValueError as e:
         raise CommandError(str(e)) from None
+    for group, fields in parsed.items():
+        overrides.setdefault(group, {}).update(fields)
     jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
                 preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
     try:
