@@ -50,25 +50,31 @@ class MemberInit:
         return nn.Parameter(torch.stack([(torch.rand(shape, generator=g) * 2 - 1) * bound for g in self.generators]))
 
 
-def _recur(gx: torch.Tensor, w_h: torch.Tensor, h: torch.Tensor, c: torch.Tensor, keep: bool):
+def _recur(gx: torch.Tensor, w_h: torch.Tensor, h: torch.Tensor, c: torch.Tensor, keep: bool,
+           active: Sequence[int] | None = None):
     """The recurrence of :func:`lstm_recurrence` with autograd off: the outputs [G, T, N, H] and c_T,
     and with ``keep`` what the backward pass reads: the gate activations [G, T, N, 4H] (i, f, g, o
-    after their nonlinearities), the cell states and their tanh [G, T, N, H]."""
+    after their nonlinearities), the cell states and their tanh [G, T, N, H]. With ``active`` (rows
+    sorted, see :func:`lstm_recurrence`) step k computes only its first active[k] rows; the outputs of
+    the others are zero, and c_T is None."""
     g_, t, n, four = gx.shape
     hd = four // 4
-    hs = gx.new_empty(g_, t, n, hd)
+    hs = gx.new_empty(g_, t, n, hd) if active is None else gx.new_zeros(g_, t, n, hd)  # rows past their end: 0
     acts, cs, tcs = (gx.new_empty(g_, t, n, x) for x in (four, hd, hd)) if keep else (None, None, None)
     for k in range(t):
-        g = torch.baddbmm(gx[:, k], h, w_h)  # [G, N, 4H]
+        m = n if active is None else active[k]
+        if m == 0:
+            break
+        g = torch.baddbmm(gx[:, k, :m], h[:, :m], w_h)  # [G, m, 4H]
         g[..., :2 * hd].sigmoid_()
         g[..., 2 * hd: 3 * hd].tanh_()
         g[..., 3 * hd:].sigmoid_()
-        c = torch.mul(g[..., hd: 2 * hd], c, out=cs[:, k] if keep else None).addcmul_(g[..., :hd], g[..., 2 * hd: 3 * hd])
-        tc = torch.tanh(c, out=tcs[:, k] if keep else None)
-        h = torch.mul(g[..., 3 * hd:], tc, out=hs[:, k])
+        c = torch.mul(g[..., hd: 2 * hd], c[:, :m], out=cs[:, k, :m] if keep else None).addcmul_(g[..., :hd], g[..., 2 * hd: 3 * hd])
+        tc = torch.tanh(c, out=tcs[:, k, :m] if keep else None)
+        h = torch.mul(g[..., 3 * hd:], tc, out=hs[:, k, :m])
         if keep:
-            acts[:, k] = g
-    return hs, c, acts, cs, tcs
+            acts[:, k, :m] = g
+    return hs, (c if active is None else None), acts, cs, tcs
 
 
 class _LSTMRecurrence(torch.autograd.Function):
@@ -77,41 +83,51 @@ class _LSTMRecurrence(torch.autograd.Function):
     adds T small ones), and no graph is recorded per step. Tensors are [G, T, N, ...]."""
 
     @staticmethod
-    def forward(ctx, gx, w_h, h0, c0):
-        hs, c, acts, cs, tcs = _recur(gx, w_h, h0, c0, keep=True)
+    def forward(ctx, gx, w_h, h0, c0, active=None):
+        hs, c, acts, cs, tcs = _recur(gx, w_h, h0, c0, True, active)
         ctx.save_for_backward(w_h, h0, c0, hs, acts, cs, tcs)
+        ctx.active = active
         return hs, c
 
     @staticmethod
     @once_differentiable
     def backward(ctx, d_hs, d_c):
         w_h, h0, c0, hs, acts, cs, tcs = ctx.saved_tensors
+        active = ctx.active
         g_, t, n, hd = hs.shape
         d_hs = torch.zeros_like(hs) if d_hs is None else d_hs
         dgates = torch.empty_like(acts)  # [G, T, N, 4H]: ∂ / ∂(gate inputs) of every step
         dc = torch.zeros_like(c0) if d_c is None else d_c.clone()
         w_t = w_h.transpose(1, 2).contiguous()
         dh, u = torch.empty_like(c0), torch.empty_like(c0)
+        after = 0  # rows active at step k + 1
         for k in range(t - 1, -1, -1):  # step by step, on tensors that stay in cache
-            a, d = acts[:, k].view(g_, n, 4, hd), dgates[:, k].view(g_, n, 4, hd)
+            m = n if active is None else active[k]
+            if m < n:  # rows past their last step: no gradient reaches their gates (their state is not returned)
+                dgates[:, k, m:] = 0.0
+            if m == 0:
+                continue
+            a, d = acts[:, k, :m].view(g_, m, 4, hd), dgates[:, k, :m].view(g_, m, 4, hd)
             i, f, gg, o = a.unbind(2)
-            if k == t - 1:
-                dh.copy_(d_hs[:, k])
-            else:
-                torch.baddbmm(d_hs[:, k], dgates[:, k + 1], w_t, out=dh)
-            torch.addcmul(_ONE, tcs[:, k], tcs[:, k], value=-1, out=u).mul_(o)  # ∂h / ∂c = o (1 - tanh² c)
-            dc.addcmul_(dh, u)
+            dh_k, u_k, dc_k, tc = dh[:, :m], u[:, :m], dc[:, :m], tcs[:, k, :m]
+            if after:  # the rows active at step k + 1 carry its gates' gradient back
+                torch.baddbmm(d_hs[:, k, :after], dgates[:, k + 1, :after], w_t, out=dh[:, :after])
+            if after < m:  # rows whose last step is k
+                dh[:, after:m].copy_(d_hs[:, k, after:m])
+            torch.addcmul(_ONE, tc, tc, value=-1, out=u_k).mul_(o)  # ∂h / ∂c = o (1 - tanh² c)
+            dc_k.addcmul_(dh_k, u_k)
             torch.addcmul(a, a, a, value=-1, out=d)  # σ' = σ (1 - σ) of i, f, o
             torch.addcmul(_ONE, gg, gg, value=-1, out=d[:, :, 2])  # tanh' = 1 - tanh² of g
-            d[:, :, 0].mul_(gg).mul_(dc)  # ∂c / ∂i = g
-            d[:, :, 1].mul_(cs[:, k - 1] if k else c0).mul_(dc)  # ∂c / ∂f = c_prev
-            d[:, :, 2].mul_(i).mul_(dc)  # ∂c / ∂g = i
-            d[:, :, 3].mul_(tcs[:, k]).mul_(dh)  # ∂h / ∂o = tanh c
-            dc.mul_(f)
+            d[:, :, 0].mul_(gg).mul_(dc_k)  # ∂c / ∂i = g
+            d[:, :, 1].mul_(cs[:, k - 1, :m] if k else c0[:, :m]).mul_(dc_k)  # ∂c / ∂f = c_prev
+            d[:, :, 2].mul_(i).mul_(dc_k)  # ∂c / ∂g = i
+            d[:, :, 3].mul_(tc).mul_(dh_k)  # ∂h / ∂o = tanh c
+            dc_k.mul_(f)
+            after = m
         d_h0 = torch.bmm(dgates[:, 0], w_t)
         h_prev = torch.cat([h0[:, None], hs[:, :-1]], dim=1).view(g_, t * n, hd)
         d_w = torch.bmm(h_prev.transpose(1, 2), dgates.view(g_, t * n, 4 * hd))
-        return dgates, d_w, d_h0, dc
+        return dgates, d_w, d_h0, dc, None
 
 
 _ONE = torch.tensor(1.0)
@@ -133,20 +149,40 @@ def gate_inputs(z: torch.Tensor, theta_dim: int, w_x: torch.Tensor, bias: torch.
     return F.embedding(z + offsets, w_x.reshape(n * f, -1)) + bias.view(*at_theta, -1)
 
 
-def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor
-                    ) -> tuple[torch.Tensor, LSTMState]:
+def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
+                    active: Sequence[int] | None = None) -> tuple[torch.Tensor, LSTMState | None]:
     """An LSTM's recurrence for G independent weight sets at once: gate inputs ``gx`` [G, T, N, 4H]
     (the input's and the bias's share, for the whole sequence), recurrent weights ``w_h``
     [G, H, 4H], initial state ``h0``, ``c0`` [G, N, H]. Returns (outputs h_1..h_T [G, N, T, H], (h_T, c_T));
     the outputs are a transposed view and h_T a view of them: change none of them in place.
     Gate order (i, f, g, o) as in :class:`torch.nn.LSTM`. With gradients, a hand-written backward
-    pass (:class:`_LSTMRecurrence`); without, the same loop with nothing kept for it."""
+    pass (:class:`_LSTMRecurrence`); without, the same loop with nothing kept for it.
+
+    ``active`` (T non-increasing counts, the rows sorted by how many steps they have): step k computes
+    only its first active[k] rows, and the others' outputs are zero (for whole episodes of unequal
+    length, a loss masked past each episode's end: a replayed batch is mostly padding once episodes
+    finish early). The active rows' outputs and gradients are those of the full recurrence; the final
+    state is then None (rows end at different steps)."""
     gx = gx.contiguous()
+    if active is not None:
+        active = [int(m) for m in active]
+        if len(active) != gx.shape[1] or any(b > a for a, b in zip(active, active[1:])) or active[0] > gx.shape[2]:
+            raise ValueError(f"active must be {gx.shape[1]} non-increasing row counts of at most {gx.shape[2]}")
     if torch.is_grad_enabled() and any(x.requires_grad for x in (gx, w_h, h0, c0)):
-        hs, c = _LSTMRecurrence.apply(gx, w_h, h0, c0)
+        hs, c = _LSTMRecurrence.apply(gx, w_h, h0, c0, active)
     else:
-        hs, c, *_ = _recur(gx, w_h, h0, c0, keep=False)
-    return hs.transpose(1, 2), (hs[:, -1], c)
+        hs, c, *_ = _recur(gx, w_h, h0, c0, False, active)
+    return hs.transpose(1, 2), (None if active is not None else (hs[:, -1], c))
+
+
+def sorted_rows(steps: torch.Tensor, t: int) -> tuple[torch.Tensor, list[int]]:
+    """The order of rows by decreasing ``steps`` (each row's steps that matter, [N]) and the active
+    counts of :func:`lstm_recurrence` for ``t`` steps: (order [N], active [t])."""
+    steps = steps.clamp(0, t)
+    order = torch.argsort(steps, descending=True, stable=True)
+    counts = torch.bincount(steps, minlength=t + 1)  # rows with exactly s steps
+    active = (counts.sum() - torch.cumsum(counts, 0))[:t]  # rows with more than k steps
+    return order, active.tolist()
 
 
 class EnsembleLSTM(nn.Module):
@@ -205,10 +241,13 @@ class DRQN(nn.Module):
         self.fc = EnsembleLinear(hidden, head_hidden, init)
         self.q = EnsembleLinear(head_hidden, N_ACTIONS, init)
 
-    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """z [Θ, B, T] free-cell indices; returns (Q [Θ, B, T, A], state)."""
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None,
+                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """z [Θ, B, T] free-cell indices; returns (Q [Θ, B, T, A], state). ``steps`` [Θ, B] (the steps of
+        each sequence that matter, see :class:`~inference.shared.SharedLSTM`): a per-θ ensemble computes
+        every step anyway, and returns no state (None), as a shared network does."""
         h, state = self.lstm(z, state)
-        return self.q(torch.relu(self.fc(h))), state
+        return self.q(torch.relu(self.fc(h))), (None if steps is not None else state)
 
 
 class Predictor(nn.Module):
@@ -231,9 +270,11 @@ class Predictor(nn.Module):
         self.end_fc = EnsembleLinear(hidden, head_hidden, init)
         self.end = EnsembleLinear(head_hidden, 1, init)
 
-    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
-        return self.lstm(z, state)
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None,
+                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state); ``steps`` as :class:`DRQN`'s."""
+        h, state = self.lstm(z, state)
+        return h, (None if steps is not None else state)
 
     def initial_summary(self, batch: int) -> torch.Tensor:
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""

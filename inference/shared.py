@@ -45,7 +45,7 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence
+from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, sorted_rows
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -117,18 +117,31 @@ class SharedLSTM(nn.Module):
         """Recurrent weights per θ [Θ, H, 4H], or None: ``w_h`` for every θ (:class:`ThetaLSTM`: per θ)."""
         return None
 
-    def forward(self, z: torch.Tensor, features: torch.Tensor,
-                state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """z [Θ, B, T] long, ``features`` [Θ, C]; returns (hidden outputs [Θ, B, T, H], final state)."""
+    def forward(self, z: torch.Tensor, features: torch.Tensor, state: LSTMState | None = None,
+                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """z [Θ, B, T] long, ``features`` [Θ, C]; returns (hidden outputs [Θ, B, T, H], final state).
+        ``steps`` [Θ, B]: only each sequence's first steps matter (a masked loss on whole episodes);
+        the one recurrence for every θ then computes just those (:func:`sorted_rows`), the outputs
+        after them are zero and no final state is returned (None). Per-θ recurrent weights compute
+        every step."""
         n, b, t = z.shape
         hd = self.hidden
-        h, c = (torch.zeros(n, b, hd), torch.zeros(n, b, hd)) if state is None else state
+        h, c = (self.w_h.new_zeros(n, b, hd), self.w_h.new_zeros(n, b, hd)) if state is None else state
         w_x, w_h, bias = self.inputs(features), self.recurrent(features), self.theta_bias(features)
         if w_h is not None:  # per-θ recurrent weights: the recurrence of a per-θ ensemble
-            return lstm_recurrence(gate_inputs(z.transpose(1, 2), 0, w_x, bias), w_h, h, c)
-        gx = gate_inputs(z.permute(2, 0, 1), 1, w_x, bias)  # [T, Θ, B, 4H]
-        out, (h, c) = lstm_recurrence(gx.reshape(1, t, n * b, 4 * hd), self.w_h[None], h.reshape(1, n * b, hd),
-                                      c.reshape(1, n * b, hd))  # one matmul per step for every θ
+            out, state = lstm_recurrence(gate_inputs(z.transpose(1, 2), 0, w_x, bias), w_h, h, c)
+            return out, (None if steps is not None else state)
+        h, c = h.reshape(1, n * b, hd), c.reshape(1, n * b, hd)
+        if steps is not None:  # rows (θ, episode) by decreasing length: step k runs the rows that reach it
+            order, active = sorted_rows(steps.reshape(-1), t)
+            f = w_x.shape[-2]
+            rows = (torch.arange(n) * f).repeat_interleave(b)[order]  # each sorted row's θ block in the table
+            table = (w_x + bias[:, None]).reshape(n * f, 4 * hd)  # gate_inputs' table: the same sums
+            gx = F.embedding(z.reshape(n * b, t)[order].T + rows, table)[None]  # [1, T, Θ·B sorted, 4H]
+            out, _ = lstm_recurrence(gx, self.w_h[None], h[:, order], c[:, order], active)
+            return out[:, torch.argsort(order)].reshape(n, b, t, hd), None
+        gx = gate_inputs(z.permute(2, 0, 1), 1, w_x, bias).reshape(1, t, n * b, 4 * hd)  # [1, T, Θ·B, 4H]
+        out, (h, c) = lstm_recurrence(gx, self.w_h[None], h, c)  # one matmul per step for every θ
         return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -269,10 +282,12 @@ class SharedDRQN(_Conditioned):
         # dueling heads (Wang et al. 2016): Q = V + A - mean_a A, ``q`` the advantages A and ``v`` the value
         self.v = SharedLinear(c, head_hidden, 1, g, "q" in tw) if self.dueling else None
 
-    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state)."""
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None,
+                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state). With
+        ``steps`` [Θ, B] the recurrence runs only each sequence's first ``steps`` (:class:`SharedLSTM`)."""
         self._check(z)
-        h, state = self.lstm(z, self.features, state)
+        h, state = self.lstm(z, self.features, state, steps)
         x = torch.relu(self.fc(h, self.features))
         q = self.q(x, self.features)
         if self.v is not None:
@@ -314,10 +329,11 @@ class SharedPredictor(_Conditioned):
         self.end_fc = SharedLinear(c, hidden, head_hidden, g, "end_fc" in tw)
         self.end = SharedLinear(c, head_hidden, 1, g, "end" in tw)
 
-    def forward(self, z: torch.Tensor, state: LSTMState | None = None) -> tuple[torch.Tensor, LSTMState]:
-        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state)."""
+    def forward(self, z: torch.Tensor, state: LSTMState | None = None,
+                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """z [Θ, B, T]; returns (summaries h [Θ, B, T, H] of Z_0:k, state); ``steps`` as :class:`SharedDRQN`'s."""
         self._check(z)
-        return self.lstm(z, self.features, state)
+        return self.lstm(z, self.features, state, steps)
 
     def initial_summary(self, batch: int) -> torch.Tensor:
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""

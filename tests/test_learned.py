@@ -669,6 +669,41 @@ def test_lstm_recurrence_matches_autograd_of_the_plain_loop():
     assert torch.allclose(out, got[0][0], atol=1e-12) and torch.allclose(c, got[0][2], atol=1e-12)
 
 
+def test_recurrence_skips_the_steps_past_each_sequences_end():
+    """With ``steps`` a shared LSTM runs each (θ, episode) row only up to its own length (rows sorted
+    by length, step k on the rows that reach it): at those steps the outputs and every parameter's
+    gradient are the full recurrence's (float64), the outputs past them are zero, no final state is
+    returned, and gradcheck agrees with the packed backward pass."""
+    from inference.models import lstm_recurrence, sorted_rows
+    from inference.shared import SharedLSTM
+
+    gen = torch.Generator().manual_seed(3)
+    lstm = SharedLSTM(6, 10, 8, gen).double()
+    features = torch.rand(3, 6, generator=gen, dtype=torch.float64)
+    z = torch.randint(0, 10, (3, 5, 12), generator=gen)
+    steps = torch.randint(0, 13, (3, 5), generator=gen)
+    steps[0, 0], steps[1, 1], steps[2, 2] = 12, 0, 1  # a whole row, an empty one, one step
+    kept = (torch.arange(12) < steps[..., None]).double()[..., None]
+    weights = torch.randn(3, 5, 12, 8, generator=gen, dtype=torch.float64)
+    got = []
+    for s in (None, steps):
+        lstm.zero_grad()
+        out, state = lstm(z, features, None, s)
+        (out * weights * kept).sum().backward()
+        got.append((out, state, [p.grad.clone() for p in lstm.parameters()]))
+    (full, full_state, full_grads), (packed, packed_state, packed_grads) = got
+    assert full_state is not None and packed_state is None
+    assert torch.allclose(full * kept, packed * kept, atol=1e-13) and not (packed * (1 - kept)).any()
+    assert all(torch.allclose(a, b, atol=1e-13) for a, b in zip(full_grads, packed_grads, strict=True))
+    order, active = sorted_rows(torch.tensor([2, 0, 3, 3, 1]), 4)
+    assert order.tolist() == [2, 3, 0, 4, 1] and active == [4, 3, 2, 0]
+    inputs = [torch.randn(*shape, generator=gen, dtype=torch.float64).requires_grad_()
+              for shape in ((1, 6, 5, 16), (1, 4, 16), (1, 5, 4), (1, 5, 4))]
+    assert torch.autograd.gradcheck(lambda *x: lstm_recurrence(*x, active=[5, 4, 4, 2, 1, 0])[0], inputs)
+    with pytest.raises(ValueError, match="non-increasing"):
+        lstm_recurrence(*inputs, active=[3, 4, 4, 2, 1, 0])
+
+
 @pytest.mark.parametrize("name, options", [("learned", {}), ("learned", {"likelihood": "paper"}), ("trajectory", {})])
 @pytest.mark.parametrize("use_actions", [False, True])
 def test_online_step_equals_batched_replay(rescue, rescue_recordings, name, options, use_actions):

@@ -21,7 +21,7 @@ def predictor_losses(predictor: Predictor, batch, cells_rc: torch.Tensor) -> tup
     (and of z_0), the eq. (11) squared error of the expected (row, col), and the end's BCE."""
     z, actions, _, length, terminated = batch
     n, b, t1 = z.shape
-    h, _ = predictor(z)  # [Θ, B, T+1, H] summaries of Z_0:k
+    h, _ = predictor(z, steps=length + 1)  # [Θ, B, T+1, H] summaries of Z_0:k (z_0 .. z_length matter)
     h_prev = torch.cat([predictor.initial_summary(b), h[:, :, :-1]], dim=2)
     acts = torch.cat([torch.full((n, b, 1), NO_ACTION), actions], dim=2)  # [Θ, B, T+1]
     logits, mean = predictor.heads(h_prev, acts)

@@ -20,9 +20,10 @@ def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, lam: float) -> torch.
     (Double DQN), zero past a terminal state."""
     z, actions, rewards, length, terminated = batch
     t = actions.shape[-1]
-    q, _ = drqn(z)  # [Θ, B, T+1, A]
+    steps = length + 1  # z_0 .. z_length; later steps are padding (a shared network skips them)
+    q, _ = drqn(z, steps=steps)  # [Θ, B, T+1, A]
     with torch.no_grad():
-        q_target, _ = target(z)
+        q_target, _ = target(z, steps=steps)
         v = q_target.gather(-1, q.detach().argmax(-1, keepdim=True))[..., 0]  # [Θ, B, T+1]
         g = torch.zeros_like(v[..., 0])
         ys = []
