@@ -276,11 +276,22 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
         cum[k, :live] = belief.cum
         act_theta[k, :live] = belief.action_probs()
 
-    _check_possible(cum, lengths, eps)
-    log_evidence, logpost = _log_evidence_and_posterior(cum)
+    lost = _impossible(cum, lengths)  # [n] recordings no θ explains at some step
+    redone = {}
+    if lost.any():  # in float64 where the method has it (exact: a path float32 underflowed), else an error
+        precise = getattr(method, "precise", lambda: None)()
+        if precise is None:
+            _check_possible(cum, lengths, eps)
+        again = np.flatnonzero(lost)
+        redone = dict(zip(again.tolist(), _run_sorted(precise, [eps[i] for i in again], log_prior, use_actions, cells)))
+    with np.errstate(invalid="ignore"):  # the rows redone above are all -inf here
+        log_evidence, logpost = _log_evidence_and_posterior(cum)
     posterior = np.exp(logpost)  # [T+1, n, Θ]
     traces = []
     for i, ep in enumerate(eps):
+        if i in redone:
+            traces.append(redone[i])
+            continue
         t = ep.n_steps + 1
         post = np.ascontiguousarray(posterior[:t, i])
         act = np.array(act_theta[:t, i], dtype=np.float64)  # [T+1, Θ, A]
@@ -298,10 +309,20 @@ def _apply_end(belief: Belief, ends_now: np.ndarray, known: np.ndarray, terminat
     return belief.end(terminated, known)
 
 
+def _impossible_steps(cum: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """[T+1, n]: the steps of each recording at which no configuration explains it (``cum`` [T+1, n, Θ] all -inf)."""
+    return ~np.isfinite(cum).any(axis=2) & (np.arange(cum.shape[0])[:, None] <= lengths[None, :])
+
+
+def _impossible(cum: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """[n] the recordings that no configuration explains at some step."""
+    return _impossible_steps(cum, lengths).any(axis=0)
+
+
 def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps) -> None:
     """A :class:`RecordingError` naming the first step (and, at it, the first recording) at which no
     configuration explains a recording: ``cum`` [T+1, n, Θ] all -inf there."""
-    impossible = ~np.isfinite(cum).any(axis=2) & (np.arange(cum.shape[0])[:, None] <= lengths[None, :])  # [T+1, n]
+    impossible = _impossible_steps(cum, lengths)  # [T+1, n]
     if impossible.any():
         k, i = np.unravel_index(int(np.argmax(impossible)), impossible.shape)
         ep = eps[i]

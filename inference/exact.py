@@ -64,6 +64,7 @@ class ExactMethod:
         self.name = "exact" if behaviour == "boltzmann" else "exact-blind"
         self.eta = scenario.eta if eta is None else float(eta)
         self.dtype = dt = np.dtype(dtype)
+        self._precise: ExactMethod | None = None
         world = scenario.world
         n_theta, n_free = world.wall.shape
         n_masks = world.n_masks
@@ -160,6 +161,18 @@ class ExactMethod:
         self._pi_dt = np.ascontiguousarray(self._pi.transpose(0, 3, 2, 1), dtype=dt)
         self._ones = np.ones(n_masks, dtype=dt)
         self._live_dt = self._live.astype(dt)
+
+    def precise(self) -> ExactMethod | None:
+        """This filter in float64, or None where it is that already. A batched replay redoes in it the
+        recordings that no θ explains in float32: the paths left can fall below float32's range within
+        one step (measured on a drqn recording with its actions: back at the start, the paths that had
+        rescued every injury, so ended there, took all but 5e-33 of the mass; the recording went on),
+        and a path that underflows is gone for good."""
+        if self.dtype == np.float64:
+            return None
+        if self._precise is None:
+            self._precise = ExactMethod(self.scenario, self.eta, self.behaviour, dtype=np.float64)
+        return self._precise
 
     def start(self, z0: np.ndarray) -> tuple[ExactState, np.ndarray]:
         n_theta, n_masks, _ = self._n

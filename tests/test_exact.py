@@ -194,3 +194,48 @@ def test_an_all_but_ruled_out_action_keeps_the_posterior_finite(rescue, tmp_path
         assert np.allclose(a.posterior, b.posterior, atol=1e-5, rtol=0)
     state, ll = ExactMethod(rescue).start(np.array([], dtype=np.int64))  # no recordings: empty, as before the check
     assert ll.shape == (0, rescue.n_theta) and state.alpha.shape[0] == 0
+
+
+# A drqn recording of `rescue` (θ 24, the shipped bank's agent at seed 20251213, episode 1; free-cell indices):
+# at step 57 it is back at the start with the exit's paths holding all but ~1e-33 of the mass under every θ
+# still possible (the episode would have ended had both injuries been rescued), and it goes on.
+_UNDERFLOW_Z = [0, 2, 7, 1, 2, 3, 4, 4, 5, 11, 11, 16, 23, 22, 21, 20, 21, 20, 21, 20, 20, 20, 15, 14, 13, 18, 18, 24, 28,
+                29, 24, 18, 13, 14, 15, 20, 21, 22, 23, 16, 11, 9, 9, 5, 4, 8, 3, 2, 1, 0, 1, 1, 6, 8, 7, 2, 1, 0, 0, 0,
+                1, 2, 7, 7, 2, 7, 2, 7, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 0, 1, 1, 0, 0, 1, 1, 6, 7, 2, 7, 6, 1,
+                1, 6, 6, 6, 7, 2]
+_UNDERFLOW_A = [3, 3, 0, 3, 3, 3, 0, 3, 1, 1, 1, 1, 2, 2, 2, 0, 2, 0, 2, 0, 0, 0, 2, 2, 1, 1, 1, 1, 1, 0, 0, 0, 3, 3, 1, 3,
+                3, 3, 0, 0, 0, 0, 0, 2, 2, 2, 2, 2, 2, 3, 0, 1, 3, 1, 0, 1, 2, 1, 0, 0, 3, 1, 1, 0, 1, 0, 1, 2, 0, 2, 2,
+                1, 1, 0, 2, 1, 0, 1, 1, 0, 2, 1, 3, 0, 1, 0, 3, 0, 1, 0, 0, 1, 2, 0, 0, 1, 1, 1, 3, 0]
+
+
+def test_a_path_float32_loses_is_replayed_in_float64(rescue):
+    """A valid recording whose only surviving paths fall below float32's range within one step: the
+    float32 filter alone finds no θ that explains it, so a batched replay redoes that recording in
+    float64 (the method's ``precise``), beside a recording float32 handles, which stays as it was; a
+    recording that is impossible in float64 too is still an error naming it."""
+    from recorder import topics
+    from recorder.recording import Episode, RecordingError
+
+    world = rescue.world
+    obs = world.cells_rc[np.array(_UNDERFLOW_Z)]
+    ep = Episode("underflow.mcap", rescue, obs, np.array(_UNDERFLOW_A), topics.TRUNCATED, {}, None, False)
+    fast = ExactMethod(rescue)
+    state, cum = fast.start(np.array(_UNDERFLOW_Z[:1]))
+    for k, a in enumerate(_UNDERFLOW_A[:59], start=1):
+        state, ll = fast.step(state, np.array(_UNDERFLOW_Z[k: k + 1]), np.array([a]))
+        cum = cum + ll
+    assert not np.isfinite(cum).any()  # float32 alone: every θ gone by step 59
+    precise = fast.precise()
+    assert precise.dtype == np.float64 and precise.precise() is None and fast.precise() is precise
+    other = read(sorted(Path(__file__).parent.parent.joinpath("recordings").rglob("*.mcap"))[0])
+    alone = run_batch(fast, [other], use_actions=True)[0]
+    trace, beside = run_batch(fast, [ep, other], use_actions=True)
+    direct = run_batch(precise, [ep], use_actions=True)[0]
+    assert np.isfinite(trace.log_evidence).all() and np.allclose(trace.posterior.sum(axis=1), 1)
+    assert np.array_equal(trace.posterior, direct.posterior)
+    assert trace.posterior[-1, 24] > 0.99  # the configuration that made it
+    assert np.array_equal(beside.posterior, alone.posterior)
+    far = world.cells_rc[[0, 0, 29]]  # the start, then the far corner one step later
+    wrong = Episode("wrong.mcap", rescue, far, np.array([0, 0]), topics.TRUNCATED, {}, None, False)
+    with pytest.raises(RecordingError, match="wrong.mcap: step 2"):
+        run_batch(fast, [wrong], use_actions=True)
