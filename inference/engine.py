@@ -353,6 +353,7 @@ class OnlineFilter:
         self.cells = Cells.of(self.scenario)
         self._log_prior = _prior(prior, self.scenario.n_theta)
         self._belief: Belief | None = None
+        self._history: list[tuple[np.ndarray, np.ndarray | None]] = []  # (z_k, a_k-1) of every update
         self.k = -1
 
     def _index(self, observation: tuple[int, int]) -> int:
@@ -367,15 +368,25 @@ class OnlineFilter:
         wanted. Returns the posterior after z_0..z_k; an impossible observation is a ValueError that
         leaves the posterior as it was."""
         z = np.array([self._index(observation)])
-        if self._belief is None:
-            belief = Belief.start(self.method, self._log_prior, z)
-        else:
-            belief = self._belief.step(z, None if action is None else np.array([int(action)]))
-        if not belief.possible()[0]:
-            raise ValueError(f"observation at step {self.k + 1}: {tuple(observation)} is impossible under every configuration")
+        a = None if action is None else np.array([int(action)])
+        belief = self._advance(self.method, self._belief, z, a)
+        if not belief.possible()[0]:  # in float64 from the start where the method has it (see run_batch)
+            precise = getattr(self.method, "precise", lambda: None)()
+            if precise is not None:
+                belief = None
+                for zk, ak in [*self._history, (z, a)]:
+                    belief = self._advance(precise, belief, zk, ak)
+            if not belief.possible()[0]:
+                raise ValueError(f"observation at step {self.k + 1}: {tuple(observation)} is impossible under every "
+                                 f"configuration")
+            self.method = precise
         self._belief = belief
+        self._history.append((z, a))
         self.k += 1
         return self.posterior()
+
+    def _advance(self, method: Method, belief: Belief | None, z: np.ndarray, action: np.ndarray | None) -> Belief:
+        return Belief.start(method, self._log_prior, z) if belief is None else belief.step(z, action)
 
     def finish(self, terminated: bool) -> StepPosterior:
         """Condition on how the episode ended (terminal state or horizon)."""

@@ -235,6 +235,10 @@ def test_a_path_float32_loses_is_replayed_in_float64(rescue):
     assert np.array_equal(trace.posterior, direct.posterior)
     assert trace.posterior[-1, 24] > 0.99  # the configuration that made it
     assert np.array_equal(beside.posterior, alone.posterior)
+    live = OnlineFilter(fast)  # a live session does the same: replays its steps in float64 once
+    for k, cell in enumerate(obs):
+        step = live.update(cell, None if k == 0 else _UNDERFLOW_A[k - 1])
+    assert live.method is precise and np.allclose(step.posterior, direct.posterior[-1], atol=1e-12)
     far = world.cells_rc[[0, 0, 29]]  # the start, then the far corner one step later
     wrong = Episode("wrong.mcap", rescue, far, np.array([0, 0]), topics.TRUNCATED, {}, None, False)
     with pytest.raises(RecordingError, match="wrong.mcap: step 2"):
