@@ -40,7 +40,7 @@ def test_behaviour_fit_scores_the_drqn_against_the_planner(rescue):
     r = behaviour_fit(rescue, bank, episodes=1, seed=5)
     assert r["steps"] > 100 and 0.0 <= r["argmax_agree"] <= 1.0 and r["gap_drqn"] > 0 and r["gap_planner"] > 0
     assert r["log_pi_planner"] > max(r[f"log_pi_eta_x{s:g}"] for s in SCALES)
-    assert r["argmax_agree"] > 0.9  # the shipped bank's DRQN is a good fit on rescue (measured 0.97)
+    assert r["argmax_agree"] > 0.9  # the shipped bank's DRQN is a good fit on rescue (measured 0.990)
 
     class PlannerQ:  # a "DRQN" that returns Q* at the reading, with the true rescued set it cannot see:
         def __init__(self, q):  # stands in only to check the agreement figure itself
@@ -76,8 +76,8 @@ def test_behaviour_misses_breaks_the_shipped_banks_misses_down(rescue):
     assert (r["m_sure"] > 0).all() and (r["m_sure"] <= 1 + 1e-6).all()
     assert (r["on_reading"] >= 0).all() and (r["on_reading"] <= 1 + 1e-6).all()
     assert (r["on_reading"][r["right"]] > 0).all()  # the true cell is never ruled out by the filter
-    assert np.mean(r["log_pi_exact"] < MISS) < 0.05  # the planner's own model (measured 0.020 at 5 per θ)
-    assert np.mean(r["log_pi"] < MISS) < 0.15  # the shipped bank (measured 0.048)
+    assert np.mean(r["log_pi_exact"] < MISS) < 0.05  # the planner's own model (measured 0.023 here, 0.020 at 5 per θ)
+    assert np.mean(r["log_pi"] < MISS) < 0.15  # the shipped bank (measured 0.031 here, 0.039 at 5 per θ)
     # the actions alone favour the true θ, the planner's own model more than the learned (0.58 / 0.18 nats)
     assert r["evidence_exact"].mean() > r["evidence"].mean() > 0
 
@@ -97,7 +97,7 @@ def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(resc
     assert r["recordings"] == rescue.n_theta
     assert np.isclose(r["learned"], r["learned_run_batch"], rtol=1e-6)
     assert np.isclose(r["uniform"], r["trajectory-pi"], rtol=1e-6)
-    assert r["every"] > r["learned"] > r["uniform"]  # measured 1.005 / 0.981 / 0.926 of exact
+    assert r["every"] > r["learned"] > r["uniform"]  # measured 0.998 / 0.993 / 0.812 of exact
     assert np.isclose(r["predictor-uniform"], r["exact-blind"], rtol=1e-4)
     assert abs(r["factorised"] / r["exact"] - 1) < 0.01  # eq. (13) with both halves exact: measured 0.999
     assert r["sharp"] > r["learned"]  # the exact rows where they differ from θ*'s help
