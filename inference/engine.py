@@ -344,7 +344,9 @@ class OnlineFilter:
     """Step-by-step posterior for a live session: :meth:`update` with each new observation.
 
     Each update costs the same at step 100 as at step 1 (the method's state is a fixed-size summary
-    of the past). ``observation`` is (row, col).
+    of the past), except the one that finds no θ possible in float32 with a method that has a float64
+    ``precise()``: it replays the session's steps in float64 (kept, a few bytes a step) and goes on in
+    it. ``observation`` is (row, col).
     """
 
     def __init__(self, method: Method, prior: np.ndarray | None = None):

@@ -161,13 +161,15 @@ def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: t
     ``active`` (T non-increasing counts, the rows sorted by how many steps they have): step k computes
     only its first active[k] rows, and the others' outputs are zero (for whole episodes of unequal
     length, a loss masked past each episode's end: a replayed batch is mostly padding once episodes
-    finish early). The active rows' outputs and gradients are those of the full recurrence; the final
-    state is then None (rows end at different steps)."""
+    finish early). The active rows' outputs and gradients are those of the full recurrence, to rounding
+    (the matmuls change shape: float32 results differ by ~1e-7); the final state is then None (rows end
+    at different steps)."""
     gx = gx.contiguous()
     if active is not None:
         active = [int(m) for m in active]
-        if len(active) != gx.shape[1] or any(b > a for a, b in zip(active, active[1:])) or active[0] > gx.shape[2]:
-            raise ValueError(f"active must be {gx.shape[1]} non-increasing row counts of at most {gx.shape[2]}")
+        t, n = gx.shape[1], gx.shape[2]
+        if len(active) != t or any(b > a for a, b in zip(active, active[1:])) or (t and not n >= active[0] >= active[-1] >= 0):
+            raise ValueError(f"active must be {t} non-increasing row counts in [0, {n}]")
     if torch.is_grad_enabled() and any(x.requires_grad for x in (gx, w_h, h0, c0)):
         hs, c = _LSTMRecurrence.apply(gx, w_h, h0, c0, active)
     else:

@@ -121,9 +121,9 @@ class SharedLSTM(nn.Module):
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
         """z [Θ, B, T] long, ``features`` [Θ, C]; returns (hidden outputs [Θ, B, T, H], final state).
         ``steps`` [Θ, B]: only each sequence's first steps matter (a masked loss on whole episodes);
-        the one recurrence for every θ then computes just those (:func:`sorted_rows`), the outputs
-        after them are zero and no final state is returned (None). Per-θ recurrent weights compute
-        every step."""
+        the one recurrence for every θ then computes just those (:func:`sorted_rows`; the same outputs
+        there to rounding), the outputs after them are zero, and no final state is returned (None).
+        Per-θ recurrent weights compute every step (the outputs past ``steps`` are then the padding's)."""
         n, b, t = z.shape
         hd = self.hidden
         h, c = (self.w_h.new_zeros(n, b, hd), self.w_h.new_zeros(n, b, hd)) if state is None else state
