@@ -276,10 +276,10 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
         cum[k, :live] = belief.cum
         act_theta[k, :live] = belief.action_probs()
 
-    lost = _impossible(cum, lengths)  # [n] recordings no θ explains at some step
+    lost = _impossible_steps(cum, lengths).any(axis=0)  # [n] recordings no θ explains at some step
     redone = {}
     if lost.any():  # in float64 where the method has it (exact: a path float32 underflowed), else an error
-        precise = getattr(method, "precise", lambda: None)()
+        precise = _precise(method)
         if precise is None:
             _check_possible(cum, lengths, eps)
         again = np.flatnonzero(lost)
@@ -314,9 +314,11 @@ def _impossible_steps(cum: np.ndarray, lengths: np.ndarray) -> np.ndarray:
     return ~np.isfinite(cum).any(axis=2) & (np.arange(cum.shape[0])[:, None] <= lengths[None, :])
 
 
-def _impossible(cum: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """[n] the recordings that no configuration explains at some step."""
-    return _impossible_steps(cum, lengths).any(axis=0)
+def _precise(method: Method) -> Method | None:
+    """The method in float64 where it computes in float32 and has that variant (``precise()``: the exact
+    filter), else None: what a replay falls back on where no θ explains a recording in its precision."""
+    precise = getattr(method, "precise", None)
+    return None if precise is None else precise()
 
 
 def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps) -> None:
@@ -373,7 +375,7 @@ class OnlineFilter:
         a = None if action is None else np.array([int(action)])
         belief = self._advance(self.method, self._belief, z, a)
         if not belief.possible()[0]:  # in float64 from the start where the method has it (see run_batch)
-            precise = getattr(self.method, "precise", lambda: None)()
+            precise = _precise(self.method)
             if precise is not None:
                 belief = None
                 for zk, ak in [*self._history, (z, a)]:
