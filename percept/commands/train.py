@@ -121,8 +121,11 @@ def run(config: Config) -> int:
         raise CommandError(str(e)) from None
     for group, fields in parsed.items():
         overrides.setdefault(group, {}).update(fields)
-    jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
-                preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
+    try:  # a value out of its range (--set drqn.lam=2) is refused by the config itself
+        jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
+                    preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
+    except ValueError as e:
+        raise CommandError(f"--set: {e}") from None
     try:
         banks = _train(config, jobs)
     except BankError as e:
