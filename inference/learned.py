@@ -355,13 +355,14 @@ def make_learned(scenario: Scenario, eta: float | None = None, bank: Path | str 
                          behaviour=behaviour)
 
 
-DRQN_MODES = ("boltzmann", "greedy", "epsilon")
+DRQN_MODES = ("boltzmann", "greedy", "epsilon", "epsilon-boltzmann")
 
 
 class DrqnAgent:
     """A simulated human acting by the DRQN, which sees only the observations: by π_θ(a | h) =
     softmax(η Q_θ(h, ·)) (``boltzmann``, the paper's test setting), by argmax Q_θ (``greedy``), or
-    ε-greedily (``epsilon``: with the step's uniform u < ε the action ⌊4u/ε⌋, else the argmax). The
+    ε-greedily (``epsilon``: with the step's uniform u < ε the action ⌊4u/ε⌋, else the argmax), or with
+    ``epsilon-boltzmann`` the same uniform actions and else a draw from softmax(η Q_θ) (with u rescaled). The
     DRQN is a bank's (``bank``) or, during training, the ensemble being trained (``model``), whose
     members are the θ ``members`` (default: every θ, in order)."""
 
@@ -379,7 +380,7 @@ class DrqnAgent:
         self.model = model
         self.members = np.arange(scenario.n_theta) if members is None else np.asarray(members, dtype=np.int64)
         self.eta = None if eta is None else float(eta)
-        if mode == "boltzmann" and self.eta is None:
+        if mode in ("boltzmann", "epsilon-boltzmann") and self.eta is None:
             raise ValueError("a drqn agent acting by softmax(η Q) needs η")
 
     def begin(self, thetas: np.ndarray):
@@ -397,11 +398,14 @@ class DrqnAgent:
             q = q[:, :, 0].reshape(n, N_ACTIONS).double().numpy()
             if self.mode == "greedy":
                 return q.argmax(-1)
+            if self.mode == "boltzmann":
+                return sample_categorical(boltzmann(q, self.eta), u)
+            explore = u < self.epsilon
+            uniform = np.minimum((u / max(self.epsilon, 1e-12) * N_ACTIONS).astype(np.int64), N_ACTIONS - 1)
             if self.mode == "epsilon":
-                explore = u < self.epsilon
-                return np.where(explore, np.minimum((u / max(self.epsilon, 1e-12) * N_ACTIONS).astype(np.int64),
-                                                    N_ACTIONS - 1), q.argmax(-1))
-            return sample_categorical(boltzmann(q, self.eta), u)
+                return np.where(explore, uniform, q.argmax(-1))
+            rest = np.clip((u - self.epsilon) / max(1.0 - self.epsilon, 1e-12), 0.0, 1.0 - 1e-12)
+            return np.where(explore, uniform, sample_categorical(boltzmann(q, self.eta), rest))
 
         return act
 

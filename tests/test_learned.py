@@ -483,7 +483,8 @@ def test_train_command_smoke(tmp_path, capsys):
     scenario_file.write_text(TINY)
     out, rrd = tmp_path / "bank", tmp_path / "curves.rrd"
     for bad, why in (("drqn.lam=x", "drqn.lam must be of type float"), ("drqn.nope=1", "drqn has no field 'nope'"),
-                     ("drqn.model=members", "--networks"), ("drqn.lam=2", "drqn.lam must be in [0, 1], got 2.0")):
+                     ("drqn.model=members", "--networks"), ("drqn.lam=2", "drqn.lam must be in [0, 1], got 2.0"),
+                     ("drqn.collect_policy=soft", "drqn.collect_policy must be greedy or boltzmann")):
         assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--set", bad]) == 2
         assert why in capsys.readouterr().err
     assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2",

@@ -364,3 +364,35 @@ def test_derived_drqn_budget_gives_each_theta_its_rounds_when_a_shared_drqn_samp
     assert derived(model="shared", theta_batch=8, max_iterations=plain) == plain  # the bound still holds
     # 12 of 32 per iteration: one θ is visited every ⌈32 / 12⌉ = 3 iterations (theta_rows' epoch), not 2.67
     assert derived(model="shared", theta_batch=12) == round(0.08 * world.n_masks * world.n_free * 30 * 3)
+
+
+def test_epsilon_boltzmann_collection_explores_then_draws_from_pi(tiny):
+    """The ``epsilon-boltzmann`` collecting policy takes the uniform action ⌊4u/ε⌋ where u < ε, as
+    ε-greedy does, and elsewhere draws from softmax(η Q) with u rescaled: at ε = 0 it is the
+    ``boltzmann`` agent's draw, and its action shares follow (1 - ε) π + ε/4."""
+    from inference.learned import DrqnAgent
+    from recorder.agents import boltzmann
+
+    drqn = SharedDRQN(theta_features(tiny), tiny.world.n_free, 8, 8, seed=3).eval().requires_grad_(False)
+    thetas = np.repeat(np.arange(tiny.n_theta), 4000)
+    z = np.random.default_rng(2).integers(0, tiny.world.n_free, len(thetas))
+    zeros = np.zeros(len(thetas), np.int64)
+    u = np.random.default_rng(3).random(len(thetas))
+    eta = 3.0
+
+    def act(mode, epsilon=0.0):
+        return DrqnAgent(tiny, eta, model=drqn, mode=mode, epsilon=epsilon).begin(thetas)(z, zeros, u)
+
+    assert np.array_equal(act("epsilon-boltzmann", 0.0), act("boltzmann"))
+    eps = 0.4
+    mixed, greedy = act("epsilon-boltzmann", eps), act("epsilon", eps)
+    assert np.array_equal(mixed[u < eps], greedy[u < eps])  # the same exploring draws
+    with torch.no_grad():
+        q, _ = drqn(torch.from_numpy(z).reshape(tiny.n_theta, -1, 1))
+    pi = boltzmann(q[:, :, 0].reshape(len(thetas), 4).double().numpy(), eta)
+    expected = ((1 - eps) * pi + eps / 4).mean(0)
+    share = np.bincount(mixed, minlength=4) / len(mixed)
+    assert np.abs(share - expected).max() < 0.02, (share, expected)
+    assert np.abs(share - np.bincount(greedy, minlength=4) / len(greedy)).max() > 0.02  # not ε-greedy's shares
+    with pytest.raises(ValueError, match="η"):
+        DrqnAgent(tiny, model=drqn, mode="epsilon-boltzmann", epsilon=0.1)

@@ -109,8 +109,12 @@ class DRQNConfig:
     ``hundred`` less than e^-3, at 0.3 4.9 %, and learned / exact went 0.619 → 0.681 (docs/learned.md)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
+    collect_policy: str = "greedy"
+    """what the collecting policy does where it does not explore (ε): greedy (argmax Q_θ: ε-greedy) or
+    boltzmann (a draw from π_θ = softmax(η Q_θ) at the bank's η, the behaviour model itself: an action
+    near a tie is tried about as often as the person would try it)"""
     eps_start: float = 0.3
-    """ε of ε-greedy exploration at the start"""
+    """ε, the collecting policy's share of uniform actions, at the start"""
     eps_end: float = 0.05
     """ε after the decay"""
     eps_decay_frac: float = 0.5
@@ -248,6 +252,8 @@ class TrainConfig:
             kinds = MODELS + (("auto",) if group == "predictor" else ())
             if getattr(self, group).model not in kinds:
                 raise ValueError(f"{group}.model must be one of {', '.join(kinds)}, got {getattr(self, group).model!r}")
+        if self.drqn.collect_policy not in ("greedy", "boltzmann"):
+            raise ValueError(f"drqn.collect_policy must be greedy or boltzmann, got {self.drqn.collect_policy!r}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:

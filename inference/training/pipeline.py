@@ -346,12 +346,13 @@ class _Run:
 
     def _iteration(self, it: int, at: int, length: int, rows: np.ndarray | None, planner) -> tuple:
         """One iteration (at position ``at`` of its schedules of ``length``) on the θ ``rows`` (None: all):
-        collect ε-greedy episodes (some restarted), count and archive them, add demonstrations if
-        configured, take the gradient steps. Returns (mean return [rows], TD loss [rows], ε)."""
+        collect episodes by ``collect_policy`` with a share ε of uniform actions (some restarted), count and
+        archive them, add demonstrations if configured, take the gradient steps. Returns (mean return [rows], TD loss [rows], ε)."""
         cfg = self.config.drqn
         draws = self.draws(1, it, rows=rows)
         eps = cfg.epsilon(at, length)
-        agent = self.drqn_agent(rows, mode="epsilon", epsilon=eps)
+        mode = "epsilon-boltzmann" if cfg.collect_policy == "boltzmann" else "epsilon"  # else: the argmax
+        agent = self.drqn_agent(rows, mode=mode, epsilon=eps, eta=self.eta)
         restart = self._restarts(at, length, draws, rows)
         episodes = self.episodes(agent, cfg.collect_episodes, E.COLLECT + it * cfg.collect_episodes, restart, rows)
         self.replay.add(episodes, rows)
