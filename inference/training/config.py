@@ -109,10 +109,11 @@ class DRQNConfig:
     ``hundred`` less than e^-3, at 0.3 4.9 %, and learned / exact went 0.619 → 0.681 (docs/learned.md)"""
     tau: float = 0.05
     """Polyak rate of the target network per gradient step"""
-    collect_policy: str = "greedy"
-    """what the collecting policy does where it does not explore (ε): greedy (argmax Q_θ: ε-greedy) or
-    boltzmann (a draw from π_θ = softmax(η Q_θ) at the bank's η, the behaviour model itself: an action
-    near a tie is tried about as often as the person would try it)"""
+    collect_policy: str = "boltzmann"
+    """what the collecting policy does where it does not explore (ε): boltzmann (a draw from π_θ =
+    softmax(η Q_θ) at the bank's η, the behaviour model itself: an action near a tie is tried about as
+    often as the person would try it) or greedy (argmax Q_θ: ε-greedy, the default before). On
+    ``hundred`` learned / exact went 0.681 → 0.727 and 0.635 → 0.720 (seeds 0 / 1; docs/learned.md)"""
     eps_start: float = 0.3
     """ε, the collecting policy's share of uniform actions, at the start"""
     eps_end: float = 0.05
