@@ -22,6 +22,7 @@ from ..shared import MODELS, shared_architecture, theta_layers
 from .explore import exploration_parts
 
 BLIND_AGENTS = ("explorer", "random", "planner")
+COLLECT_POLICIES = ("greedy", "boltzmann")
 SHARED_DRQN_HIDDEN = 64  # LSTM width of a shared DRQN
 SHARED_PREDICTOR_HIDDEN = 128  # LSTM width of shared predictors
 
@@ -253,8 +254,9 @@ class TrainConfig:
             kinds = MODELS + (("auto",) if group == "predictor" else ())
             if getattr(self, group).model not in kinds:
                 raise ValueError(f"{group}.model must be one of {', '.join(kinds)}, got {getattr(self, group).model!r}")
-        if self.drqn.collect_policy not in ("greedy", "boltzmann"):
-            raise ValueError(f"drqn.collect_policy must be greedy or boltzmann, got {self.drqn.collect_policy!r}")
+        if self.drqn.collect_policy not in COLLECT_POLICIES:
+            raise ValueError(f"drqn.collect_policy must be {' or '.join(COLLECT_POLICIES)}, "
+                             f"got {self.drqn.collect_policy!r}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:

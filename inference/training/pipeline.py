@@ -347,7 +347,8 @@ class _Run:
     def _iteration(self, it: int, at: int, length: int, rows: np.ndarray | None, planner) -> tuple:
         """One iteration (at position ``at`` of its schedules of ``length``) on the θ ``rows`` (None: all):
         collect episodes by ``collect_policy`` with a share ε of uniform actions (some restarted), count and
-        archive them, add demonstrations if configured, take the gradient steps. Returns (mean return [rows], TD loss [rows], ε)."""
+        archive them, add demonstrations if configured, take the gradient steps. Returns (mean return
+        [rows], TD loss [rows], ε)."""
         cfg = self.config.drqn
         draws = self.draws(1, it, rows=rows)
         eps = cfg.epsilon(at, length)
