@@ -27,6 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from percept import heap as _heap
 from percept import threads as _threads
 
 TARGETS = {  # issue 13; checked in the table, never in tests
@@ -297,6 +298,7 @@ def bench_train_busy(table: Table, scenario, repeats: int, n_busy: int) -> None:
 def main() -> None:
     args = _args()
     n_threads = _threads.configure(args.threads)  # before torch loads
+    _heap.keep_freed_memory()
     import os
 
     from benchmarks._harness import machine, matmul_ceiling_gflops

@@ -33,6 +33,7 @@ from inference.bank import META_FILE
 from inference.methods import make_method
 from inference.training import demonstrations, networks, preset, train
 from inference.training.config import NETWORKS, parse_overrides
+from percept.heap import keep_freed_memory
 from recorder import load_scenario, make_agent, read, record
 
 def mean_p_true(traces, horizon: int) -> float:
@@ -64,6 +65,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    keep_freed_memory()  # as the percept command does
     scenario = load_scenario(args.scenario)
     overrides = networks(args.model)
     if args.demos is not None:

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from inference.bank import META_FILE
 from inference.training import preset, train
+from percept.heap import keep_freed_memory
 from recorder import load_scenario
 
 
@@ -19,6 +20,7 @@ def main() -> None:
     parser.add_argument("--scenario", default="rescue")
     parser.add_argument("--skip-full", action="store_true", help="time only the quick preset")
     args = parser.parse_args()
+    keep_freed_memory()  # as the percept command does
     scenario = load_scenario(args.scenario)
     names = ["quick"] if args.skip_full else ["quick", "full"]
     for name in names:

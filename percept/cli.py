@@ -10,7 +10,7 @@ import warnings
 
 from recorder._version import __version__
 
-from . import threads
+from . import heap, threads
 from ._args import add_config_args, config_from_args
 
 COMMANDS = ("demo", "record", "inspect", "infer", "play", "view", "report", "experiment", "train", "export")
@@ -64,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         if getattr(config, "address", None) is not None and getattr(config, "executor", "ray") == "local":
             raise ValueError("--address needs --executor ray")
         threads.configure(ns.threads)  # before any command loads torch
+        heap.keep_freed_memory()
     except ValueError as e:
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)
         return 2
