@@ -172,20 +172,30 @@ def load_supervised(folder: Path | str | None, scenario: Scenario, with_meta: bo
     return (model, meta) if with_meta else model
 
 
-def supervised_epochs(train_config: dict) -> int:
+def supervised_epochs(train_config: dict, n_theta: int) -> int:
     """Epochs that present as many trajectories as the predictor's gradient steps did."""
-    episodes, steps, batch = predictor_budget(train_config)
-    return max(1, round(steps * batch / episodes))
+    per_theta, presented = predictor_budget(train_config, n_theta)
+    return max(1, round(presented / (per_theta * n_theta)))
 
 
-def predictor_budget(train_config: dict) -> tuple[int, int, int]:
-    """(episodes per θ, gradient steps, batch) of a bank's predictor, from its saved ``train_config``
-    (nested by group; banks written before the grouping have flat ``predictor_*`` names)."""
-    if "predictor" in train_config:
-        p = train_config["predictor"]
-        return int(p["episodes"]), int(p["steps"]), int(p["batch"])
-    return (int(train_config["predictor_episodes"]), int(train_config["predictor_steps"]),
-            int(train_config["predictor_batch"]))
+def predictor_budget(train_config: dict, n_theta: int) -> tuple[int, int]:
+    """(trajectories per θ in a bank's predictor dataset, trajectories its gradient steps presented in all),
+    from the bank's saved ``train_config`` (nested by group; banks written before the grouping have flat
+    ``predictor_*`` names, and per-θ predictors). Shared predictors train on ``theta_batch`` θ per step, so
+    their dataset holds fewer trajectories per θ (:func:`~inference.training.config.data_episodes`) and
+    each step presents ``shared_batch`` of each of those θ."""
+    from .training.config import PredictorConfig, data_episodes
+
+    if "predictor" not in train_config:
+        episodes, steps = int(train_config["predictor_episodes"]), int(train_config["predictor_steps"])
+        return episodes, steps * int(train_config["predictor_batch"]) * n_theta
+    p = train_config["predictor"]
+    episodes, steps = int(p["episodes"]), int(p["steps"])
+    if p.get("model") != "shared":
+        return episodes, steps * int(p["batch"]) * n_theta
+    config = PredictorConfig(model="shared", theta_batch=int(p["theta_batch"]), min_episodes=int(p["min_episodes"]))
+    per_step = min(n_theta, config.theta_batch or n_theta)
+    return data_episodes(n_theta, config, episodes), steps * int(p["shared_batch"]) * per_step
 
 
 def is_trained_for(folder: Path) -> bool:
@@ -208,8 +218,8 @@ def train_supervised_bank(folder: Path, scenario: Scenario, progress=None) -> Pa
 
     meta = json.loads((Path(folder) / BANK_META_FILE).read_text())
     seed = int(meta["seed"])
-    per_theta = predictor_budget(meta["train_config"])[0]
-    config = SupervisedConfig(epochs=supervised_epochs(meta["train_config"]))
+    per_theta = predictor_budget(meta["train_config"], scenario.n_theta)[0]
+    config = SupervisedConfig(epochs=supervised_epochs(meta["train_config"], scenario.n_theta))
     agent = DrqnAgent(scenario, bank=folder)
     data = EpisodeStore(scenario.n_theta, per_theta, scenario.horizon).fill(scenario, agent, PREDICTOR, seed)
     thetas = np.repeat(np.arange(scenario.n_theta), per_theta)

@@ -1,6 +1,7 @@
 """The baselines: `trajectory` (a behaviour-blind prediction model), its ablation `trajectory-pi`, and
 `supervised` (a recurrent classifier)."""
 
+import dataclasses
 import json
 import shutil
 
@@ -73,8 +74,26 @@ def test_shipped_bank_has_the_supervised_baseline_of_its_own_trajectories(rescue
     meta = json.loads((folder / META_FILE).read_text())
     bank = json.loads((folder / "bank.json").read_text())
     assert meta["source"]["agent"] == "drqn"
-    assert meta["source"]["episodes_per_theta"] == predictor_budget(bank["train_config"])[0]
+    assert meta["source"]["episodes_per_theta"] == predictor_budget(bank["train_config"], rescue.n_theta)[0]
     assert meta["scenario_sha256"] == rescue.sha256
+
+
+def test_supervised_budget_is_the_predictors_dataset_and_presentations():
+    """The classifier sees the predictor's dataset as many times over as the predictor's steps presented
+    trajectories: per-θ predictors (rescue's full preset) 800 per θ, 12 epochs; shared predictors on 512 θ
+    train 32 θ per step on 50 trajectories per θ (800 · 32 / 512), 3 epochs, not 800 per θ of all 512."""
+    from inference.supervised import supervised_epochs
+    from inference.training import preset
+
+    members = dataclasses.asdict(preset("full").replace(predictor={"model": "members"}))
+    assert predictor_budget(members, 32) == (800, 600 * 16 * 32)
+    assert supervised_epochs(members, 32) == 12
+    shared = dataclasses.asdict(preset("full").replace(predictor={"model": "shared"}))
+    assert predictor_budget(shared, 512) == (50, 600 * 4 * 32)
+    assert supervised_epochs(shared, 512) == 3
+    assert predictor_budget(shared, 20) == (800, 600 * 4 * 20)  # fewer θ than a step's share: every θ, every step
+    legacy = {"predictor_episodes": 200, "predictor_steps": 300, "predictor_batch": 8}
+    assert predictor_budget(legacy, 32) == (200, 300 * 8 * 32)
 
 
 def test_supervised_learns_on_a_small_scenario(tiny):

@@ -133,7 +133,7 @@ def run(config: Config) -> int:
     for job, out in zip(jobs, banks, strict=True):
         # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget)
         if not (config.resume and is_trained_for(out)):
-            epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"])
+            epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"], job.scenario.n_theta)
             with tqdm(total=epochs, desc=f"supervised {job.scenario.name}", unit="epoch") as bar:
                 train_supervised_bank(out, job.scenario, progress=bar.update)
         if config.rrd is not None:
