@@ -1,5 +1,6 @@
 """Wall time of the training presets on this machine: `quick` (tests; budget 60 s) and `full` (the
-shipped bank; budget 15 min). Usage: python benchmarks/train.py [--scenario rescue] [--skip-full]"""
+shipped bank; budget 15 min), the bank and its supervised baseline, as `percept train` makes them.
+Usage: python benchmarks/train.py [--scenario rescue] [--skip-full]"""
 
 from __future__ import annotations
 
@@ -9,24 +10,27 @@ import tempfile
 import time
 from pathlib import Path
 
-from inference.bank import META_FILE
-from inference.training import preset, train
-from percept.heap import keep_freed_memory
-from recorder import load_scenario
+from percept import heap, threads
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--scenario", default="rescue")
     parser.add_argument("--skip-full", action="store_true", help="time only the quick preset")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: as percept chooses)")
     args = parser.parse_args()
-    keep_freed_memory()  # as the percept command does
+    threads.configure(args.threads)  # as the percept command does, before torch loads
+    heap.keep_freed_memory()
+    from inference.bank import META_FILE
+    from inference.training import preset, train
+    from recorder import load_scenario
+
     scenario = load_scenario(args.scenario)
     names = ["quick"] if args.skip_full else ["quick", "full"]
     for name in names:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            train(scenario, Path(tmp), preset(name), progress=False)
+            train(scenario, Path(tmp), preset(name), progress=False, supervised=True)
             wall = time.perf_counter() - t0
             m = json.loads((Path(tmp) / META_FILE).read_text())["metrics"]
         budget = 60 if name == "quick" else 900

@@ -181,9 +181,11 @@ def shipped_bank(scenario_name: str) -> Path:
     return Path(str(ref))
 
 
-def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
+def load_bank(folder: Path | str | None, scenario: Scenario, as_trained: bool = False) -> Bank:
     """Load the bank in ``folder`` (a path or an fsspec URL; None: the one shipped for ``scenario``),
-    checking that it was trained for exactly ``scenario`` and that its files are intact."""
+    checking that it was trained for exactly ``scenario`` and that its files are intact. A network shared
+    by every θ is served as the per-θ ensemble it equals, unless ``as_trained``: then it stays the shared
+    network (the same function, rounded as it was in training)."""
     folder = shipped_bank(scenario.name) if folder is None else location(folder)
     meta, tensors, meta_path, weights = read_model_files(folder, WEIGHTS_FILE, META_FILE, scenario, _REQUIRED,
                                                          f"{folder} is not a model bank folder")
@@ -210,7 +212,7 @@ def load_bank(folder: Path | str | None, scenario: Scenario) -> Bank:
         module.load_state_dict({k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}, strict=True)
         module.eval()
         module.requires_grad_(False)
-    if "drqn_model" in arch or "predictor_model" in arch:  # served as the per-θ ensembles they equal
+    if ("drqn_model" in arch or "predictor_model" in arch) and not as_trained:  # served as the ensembles they equal
         from .shared import as_members
 
         drqn, predictor, blind = as_members(drqn), as_members(predictor), as_members(blind)

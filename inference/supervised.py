@@ -22,7 +22,7 @@ from recorder import Scenario
 from recorder.storage import location
 
 from .bank import META_FILE as BANK_META_FILE
-from .bank import BankError, check_tensors, read_model_files, shipped_bank, write_model_files
+from .bank import BankError, check_tensors, load_bank, read_model_files, shipped_bank, write_model_files
 from .methods import register_method
 from .models import flush_denormal, torch_threads
 
@@ -60,9 +60,11 @@ class SupervisedConfig:
 
 
 def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thetas: np.ndarray,
-                     config: SupervisedConfig, seed: int = 0, progress=None) -> tuple[Classifier, list[float]]:
+                     config: SupervisedConfig, seed: int = 0, progress=None,
+                     stop=None) -> tuple[Classifier, list[float]]:
     """Fit the classifier on trajectories ``z`` [E, T+1] (free-cell indices, -1 padding) of ``length``
-    [E] actions, labelled ``thetas`` [E]. Cross-entropy at every prefix. Returns (model, epoch losses)."""
+    [E] actions, labelled ``thetas`` [E]. Cross-entropy at every prefix. Returns (model, epoch losses);
+    when ``stop`` (an event) is set, it ends after the step under way and the losses are the epochs that finished."""
     torch.manual_seed(seed)
     gen = np.random.default_rng(seed)
     model = Classifier(scenario.world.n_free, scenario.n_theta, config.hidden, config.embed)
@@ -77,7 +79,10 @@ def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thet
     # saturated LSTM gates make denormals, which slow matmuls
     with torch_threads(1 if threads <= 2 else threads), flush_denormal():
         for _ in range(config.epochs):
-            losses.append(_epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta))
+            loss = _epoch(model, opt, gen, zt, mask, labels, length, config, scenario.n_theta, stop)
+            if stop is not None and stop.is_set():
+                break
+            losses.append(loss)
             if progress is not None:
                 progress(1)
     model.eval()
@@ -85,11 +90,13 @@ def train_classifier(scenario: Scenario, z: np.ndarray, length: np.ndarray, thet
 
 
 def _epoch(model: Classifier, opt, gen: np.random.Generator, zt: torch.Tensor, mask: torch.Tensor, labels: torch.Tensor,
-           length: np.ndarray, config: SupervisedConfig, n_theta: int) -> float:
+           length: np.ndarray, config: SupervisedConfig, n_theta: int, stop=None) -> float:
     """One pass over the trajectories in a random order; the mean loss per trajectory."""
     order = gen.permutation(len(zt))
     total = 0.0
     for lo in range(0, len(order), config.batch_size):
+        if stop is not None and stop.is_set():
+            break
         idx = torch.as_tensor(order[lo: lo + config.batch_size])
         t_max = int(length[idx.numpy()].max()) + 1
         logits, _ = model(zt[idx, :t_max])
@@ -212,24 +219,56 @@ def train_supervised_bank(folder: Path, scenario: Scenario, progress=None) -> Pa
     """Train the baseline beside the bank in ``folder`` with the learned models' simulated budget: the
     very trajectories the predictor was trained on (the bank's π_θ, agent ``drqn`` with the bank's η,
     the same episodes and the bank's seed), and as many trajectory presentations as the predictor's steps
-    made."""
+    made: the classifier ``percept train`` fits inside the run, beside the predictor's fit, on those very
+    data (:class:`BankClassifier`), bit for bit. (The bank's DRQN acts in the form it was trained in: served as
+    the per-θ ensemble it equals, a shared DRQN rounds apart and changes an episode in thousands.)"""
     from .learned import DrqnAgent
     from .training.episodes import PREDICTOR, EpisodeStore
 
-    meta = json.loads((Path(folder) / BANK_META_FILE).read_text())
-    seed = int(meta["seed"])
-    per_theta = predictor_budget(meta["train_config"], scenario.n_theta)[0]
-    config = SupervisedConfig(epochs=supervised_epochs(meta["train_config"], scenario.n_theta))
-    agent = DrqnAgent(scenario, bank=folder)
+    bank = load_bank(folder, scenario, as_trained=True)
+    meta = bank.meta
+    seed, per_theta = int(meta["seed"]), predictor_budget(meta["train_config"], scenario.n_theta)[0]
+    agent = DrqnAgent(scenario, bank.eta, model=bank.drqn)
     data = EpisodeStore(scenario.n_theta, per_theta, scenario.horizon).fill(scenario, agent, PREDICTOR, seed)
-    thetas = np.repeat(np.arange(scenario.n_theta), per_theta)
-    z = data.z.numpy().astype(np.int64).reshape(len(thetas), -1)
-    length = data.length.numpy().reshape(-1)
-    model, losses = train_classifier(scenario, z, length, thetas, config, seed=seed, progress=progress)
-    source = {"agent": "drqn", "eta": agent.eta, "episodes_per_theta": per_theta, "first_episode": PREDICTOR,
-              "bank_weights_sha256": meta["weights_sha256"]}
-    return save_supervised(folder, scenario, model, config, source=source, seed=seed,
-                           metrics={"final_loss": losses[-1], "losses": losses})
+    fitted = BankClassifier.fit(scenario, data, meta["train_config"], seed, agent.eta, progress=progress)
+    return fitted.save(folder, meta["weights_sha256"])
+
+
+@dataclass
+class BankClassifier:
+    """A classifier fitted on a bank's predictor dataset, to be saved beside that bank."""
+
+    scenario: Scenario
+    model: Classifier
+    config: SupervisedConfig
+    losses: list[float]
+    seed: int
+    eta: float
+    per_theta: int
+
+    @classmethod
+    def fit(cls, scenario: Scenario, data, train_config: dict, seed: int, eta: float, progress=None,
+            stop=None) -> BankClassifier | None:
+        """Fit on ``data`` (an :class:`~inference.training.episodes.EpisodeStore` of every θ, the bank's
+        predictor dataset) with the bank's budget (``train_config``, as saved); None when ``stop`` (an
+        event) is set before the last step."""
+        per_theta = predictor_budget(train_config, scenario.n_theta)[0]
+        config = SupervisedConfig(epochs=supervised_epochs(train_config, scenario.n_theta))
+        thetas = np.repeat(np.arange(scenario.n_theta), per_theta)
+        z = data.z.numpy().astype(np.int64).reshape(len(thetas), -1)
+        length = data.length.numpy().reshape(-1)
+        model, losses = train_classifier(scenario, z, length, thetas, config, seed=seed, progress=progress, stop=stop)
+        if len(losses) < config.epochs:
+            return None
+        return cls(scenario, model, config, losses, seed, eta, per_theta)
+
+    def save(self, folder: Path, bank_weights_sha256: str) -> Path:
+        from .training.episodes import PREDICTOR
+
+        source = {"agent": "drqn", "eta": self.eta, "episodes_per_theta": self.per_theta, "first_episode": PREDICTOR,
+                  "bank_weights_sha256": bank_weights_sha256}
+        return save_supervised(folder, self.scenario, self.model, self.config, source=source, seed=self.seed,
+                               metrics={"final_loss": self.losses[-1], "losses": self.losses})
 
 
 def make_supervised(scenario: Scenario, eta: float | None = None, bank: Path | str | None = None, **_) -> SupervisedMethod:

@@ -473,7 +473,7 @@ def test_drqn_agent_records(tiny_bank, tiny, tmp_path):
     assert ep.agent == "drqn" and ep.n_steps >= 1 and ep.actions is not None
 
 
-def test_train_command_smoke(tmp_path, capsys):
+def test_train_command_smoke(tmp_path, capsys, monkeypatch):
     """`percept train --preset quick` on a scenario file writes a loadable bank with its supervised
     baseline, and the training curves to rerun on request; ``--set`` overrides reach bank.json, and a bad
     one is an error naming it."""
@@ -487,8 +487,15 @@ def test_train_command_smoke(tmp_path, capsys):
                      ("drqn.collect_policy=soft", "drqn.collect_policy must be greedy or boltzmann")):
         assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--set", bad]) == 2
         assert why in capsys.readouterr().err
-    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick", "--seed", "2",
-                 "--rrd", str(rrd), "--demos", "1", "--set", "drqn.cross_restarts=1", "predictor.steps=40"]) == 0
+    # two threads: the supervised classifier is fitted beside the predictor's fit, in the run (not afterwards)
+    def afterwards(*args, **kwargs):
+        raise AssertionError("the command fitted the classifier after the run")
+
+    monkeypatch.setattr("inference.supervised.train_supervised_bank", afterwards)
+    assert main(["--threads", "2", "train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick",
+                 "--seed", "2", "--rrd", str(rrd), "--demos", "1", "--set", "drqn.cross_restarts=1",
+                 "predictor.steps=40"]) == 0
+    monkeypatch.undo()
     meta = load_bank(out, parse_scenario(TINY)).meta
     assert meta["seed"] == 2 and meta["train_config"]["drqn"]["demo_episodes"] == 1
     assert meta["train_config"]["drqn"]["pretrain_episodes"] == 16
@@ -499,6 +506,18 @@ def test_train_command_smoke(tmp_path, capsys):
     for series in ("drqn/episode_return/theta00", "drqn/td_loss/theta05", "predictor/predictor_ce/theta03"):
         assert f"/training/{series}" in paths, series
     assert make_method("supervised", parse_scenario(TINY), bank=out).name == "supervised"
+    # ... and it is the classifier that fitting it afterwards on the saved bank gives, bit for bit
+    from inference.supervised import META_FILE as SUPERVISED_META
+    from inference.supervised import WEIGHTS_FILE as SUPERVISED_WEIGHTS
+    from inference.supervised import train_supervised_bank
+
+    again = tmp_path / "again"
+    again.mkdir()
+    for name in ("bank.json", "weights.safetensors"):
+        shutil.copy(out / name, again / name)
+    train_supervised_bank(again, parse_scenario(TINY))
+    assert (again / SUPERVISED_WEIGHTS).read_bytes() == (out / SUPERVISED_WEIGHTS).read_bytes()
+    assert json.loads((again / SUPERVISED_META).read_text()) == json.loads((out / SUPERVISED_META).read_text())
 
 
 class ReferenceLearned:

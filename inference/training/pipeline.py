@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import time
 import threading
 from concurrent.futures import ThreadPoolExecutor, wait
@@ -36,7 +37,7 @@ import torch
 from recorder import Scenario, make_agent
 from recorder.agents import PlannerAgent
 
-from ..bank import (WEIGHTS_FILE, BankError, build_models, ensembles, read_torch_checkpoint, save_bank,
+from ..bank import (META_FILE, WEIGHTS_FILE, BankError, build_models, ensembles, read_torch_checkpoint, save_bank,
                     write_model_files)
 from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal, take_members, torch_threads
@@ -58,7 +59,7 @@ PHASES = ("drqn", "predictor", "blind")
 
 
 def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True,
-          members: Sequence[int] | None = None, drqn_from: Path | None = None) -> Path:
+          members: Sequence[int] | None = None, drqn_from: Path | None = None, supervised: bool = False) -> Path:
     """Train a bank for ``scenario`` into folder ``out`` (weights, bank.json, curves.parquet,
     checkpoint.pt). ``resume`` continues from ``out``'s checkpoint. ``members``: train only these θ
     (increasing θ indices) into a *part* of the bank (weights and ``part.json``) for
@@ -66,11 +67,14 @@ def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = Fal
     ``drqn_from``: the folder of another run of ``config``'s DRQN (its ``drqn`` group resolved alike) that has
     finished phase 1; its checkpoint's DRQN is taken as trained, so only the predictors are fitted (an
     ablation of the prediction model on one behaviour model; with ``config`` unchanged the bank is that
-    run's, bit for bit). Returns ``out``."""
+    run's, bit for bit). ``supervised``: a whole bank also gets the ``supervised`` baseline's classifier, fitted
+    on the predictor's dataset (on a thread beside the predictor's fit, with two torch threads), as
+    :func:`~inference.supervised.train_supervised_bank` fits it afterwards. Returns ``out``."""
     if drqn_from is not None and resume:
         raise ValueError("drqn_from starts a run; it cannot resume one")
     with flush_denormal():
         run = _Run(scenario, Path(out), config, progress, members)
+        run.supervised = supervised and run.whole
         if drqn_from is not None:
             run.adopt_drqn(Path(drqn_from))
         return run.run(resume)
@@ -116,6 +120,7 @@ class _Run:
         self.pool: ThreadPoolExecutor | None = None  # with two torch threads: the threads beside the main one
         self.split: _Split | None = None  # a fit split in θ halves while it runs (see fit)
         self.drqn_source: dict | None = None  # where the DRQN came from when only the predictors are fitted
+        self.supervised = False  # fit the supervised baseline's classifier too (see train)
 
     def _members(self, rows: np.ndarray | None) -> np.ndarray:
         """The θ of this run at positions ``rows`` (None: all of them)."""
@@ -246,7 +251,9 @@ class _Run:
         blind_data.fill(self.scenario, make_agent(blind_cfg.agent, self.scenario, self.eta, **options), E.BLIND,
                         self.config.seed, self.members)
         threads = torch.get_num_threads()
-        self.pool = pool = ThreadPoolExecutor(2) if threads == 2 else None  # more threads: each phase uses them all
+        # more threads: each phase uses them all; two: the blind fit beside, the classifier beside, a fit's θ half
+        self.pool = pool = ThreadPoolExecutor(3) if threads == 2 else None
+        classifier = None
         with torch_threads(threads if pool is None else 1):  # restored after the pool has shut down
             try:
                 if pool is not None:
@@ -254,14 +261,18 @@ class _Run:
                 self.train_drqn()
                 data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
                 data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
+                if self.supervised and pool is not None:
+                    classifier = pool.submit(self._classifier, data, position=2)
                 self.fit("predictor", data, 3)
                 if pool is None:
                     self.fit("blind", blind_data, 6)
+                    classifier = self._classifier(data) if self.supervised else None
                 else:
                     while not wait([beside], timeout=max(1.0, self.config.schedule.checkpoint_every_s)).done:
                         self.checkpoint()
                     beside.result()  # its error, if any
                     self.beside = None
+                    classifier = None if classifier is None else classifier.result()
             finally:
                 if pool is not None:
                     self.stop.set()  # an interrupted run: the fit beside ends after its step
@@ -282,7 +293,19 @@ class _Run:
         save_bank(self.out, self.scenario, self.drqn, self.predictor, self.blind, eta=self.eta, xi=self.config.xi,
                   likelihood=self.config.likelihood, architecture=self.arch, train_config=self.resolved,
                   seed=self.config.seed, metrics=metrics)
+        if classifier is not None:
+            classifier.save(self.out, json.loads((self.out / META_FILE).read_text())["weights_sha256"])
         return self.out
+
+    def _classifier(self, data: EpisodeStore, position: int = 0):
+        """The supervised baseline's classifier fitted on the predictor's dataset ``data`` (None when the run
+        is stopped first)."""
+        from ..supervised import BankClassifier, supervised_epochs
+
+        epochs = supervised_epochs(self.resolved, self.scenario.n_theta)
+        with self._bar(epochs, 0, "supervised", "epoch", position) as bar:
+            return BankClassifier.fit(self.scenario, data, self.resolved, self.config.seed, self.eta,
+                                      progress=bar.update, stop=self.stop)
 
     def _held_losses(self, fit: PredictorFit, data: EpisodeStore) -> dict[str, np.ndarray]:
         """A fitted predictor's losses per θ [Θ] (ce, mse, end_bce) on 64 of its episodes per θ; a shared

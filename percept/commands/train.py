@@ -131,8 +131,9 @@ def run(config: Config) -> int:
     except BankError as e:
         raise CommandError(str(e)) from None
     for job, out in zip(jobs, banks, strict=True):
-        # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget)
-        if not (config.resume and is_trained_for(out)):
+        # the supervised baseline, on trajectories of the bank's own π_θ (the same simulated budget): fitted
+        # during a local run, beside the predictor; after the merge of a run in θ groups
+        if not is_trained_for(out):
             epochs = supervised_epochs(json.loads((out / META_FILE).read_text())["train_config"], job.scenario.n_theta)
             with tqdm(total=epochs, desc=f"supervised {job.scenario.name}", unit="epoch") as bar:
                 train_supervised_bank(out, job.scenario, progress=bar.update)
@@ -180,7 +181,7 @@ def _train(config: Config, jobs: list[Job]) -> list[Path]:
     if len(jobs) == 1 and config.groups <= 1 and config.executor == "local":
         job = jobs[0]
         _check_memory(job.scenario, job.config, job.scenario.n_theta, CommandError)
-        return [train(job.scenario, job.out, job.config, resume=config.resume)]
+        return [train(job.scenario, job.out, job.config, resume=config.resume, supervised=True)]
     import tempfile
 
     from cluster.jobs import train_sharded
