@@ -1,6 +1,6 @@
 """Wall time of the training presets on this machine: `quick` (tests; budget 60 s) and `full` (the
 shipped bank; budget 15 min), the bank and its supervised baseline, as `percept train` makes them.
-Usage: python benchmarks/train.py [--scenario rescue] [--skip-full]"""
+Usage: python benchmarks/train.py [--scenario rescue] [--skip-full] [--threads N]"""
 
 from __future__ import annotations
 
