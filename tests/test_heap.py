@@ -2,6 +2,7 @@
 fresh pages in, and a user's own malloc variables win."""
 
 import os
+import platform
 import subprocess
 import sys
 
@@ -32,8 +33,7 @@ def _churn(mode: str, **env: str) -> tuple[str, int]:
     return kept, int(faults)
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or os.confstr("CS_GNU_LIBC_VERSION") is None,
-                    reason="glibc's malloc")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's malloc (this CI's Linux has it)")
 def test_freed_blocks_are_reused_without_page_faults():
     """With glibc's defaults the 40 MiB freed at the heap's top go back to the system and fault in again
     (a page per 4 KiB, about 200,000 here); kept, the same churn faults almost nothing."""

@@ -253,7 +253,7 @@ class _Run:
         threads = torch.get_num_threads()
         # more threads: each phase uses them all; two: the blind fit beside, the classifier beside, a fit's θ half
         self.pool = pool = ThreadPoolExecutor(3) if threads == 2 else None
-        classifier = None
+        classifier = fitting = None  # the supervised classifier; its fit's future when it runs beside
         with torch_threads(threads if pool is None else 1):  # restored after the pool has shut down
             try:
                 if pool is not None:
@@ -262,7 +262,7 @@ class _Run:
                 data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
                 data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
                 if self.supervised and pool is not None:
-                    classifier = pool.submit(self._classifier, data, position=2)
+                    fitting = pool.submit(self._classifier, data, position=2)
                 self.fit("predictor", data, 3)
                 if pool is None:
                     self.fit("blind", blind_data, 6)
@@ -272,7 +272,7 @@ class _Run:
                         self.checkpoint()
                     beside.result()  # its error, if any
                     self.beside = None
-                    classifier = None if classifier is None else classifier.result()
+                    classifier = None if fitting is None else fitting.result()
             finally:
                 if pool is not None:
                     self.stop.set()  # an interrupted run: the fit beside ends after its step
