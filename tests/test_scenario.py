@@ -1,8 +1,11 @@
 """Scenario parsing, validation and configuration indexing."""
 
+import warnings
+from pathlib import Path
+
 import pytest
 
-from recorder import ScenarioError, load_scenario, parse_scenario, shipped_scenarios
+from recorder import ScenarioError, ScenarioWarning, load_scenario, parse_scenario, shipped_scenarios
 
 
 BASE = """
@@ -129,3 +132,26 @@ def test_unreachable_injury_warns_naming_the_cell():
 
     with pytest.warns(ScenarioWarning, match=r"injury at row 2, column 4 cannot be reached under 1 of 2"):
         parse_scenario(BASE, origin="w.toml")
+
+
+BENCHMARK_SCENARIOS = sorted((Path(__file__).parents[1] / "benchmarks" / "scenarios").glob("*.toml"))
+# the sizes their comments and the README state, and the one that walls injuries off on purpose
+SIZES = {"atrium": 36, "corridor": 6, "hundred": 128, "loops": 24, "nine": 512, "ward": 12, "wide": 64}
+
+
+@pytest.mark.parametrize("path", BENCHMARK_SCENARIOS, ids=lambda p: p.stem)
+def test_benchmark_scenarios_parse_as_described(path):
+    """Every scenario of benchmarks/scenarios/ parses, has the configurations its comment states, and only
+    `wide` warns (its comment says which of its layouts wall an injury off)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        scenario = load_scenario(path)
+    assert scenario.name == path.stem
+    assert scenario.n_theta == SIZES[path.stem]
+    assert f"{scenario.n_theta} configurations" in path.read_text()
+    warned = [w for w in caught if issubclass(w.category, ScenarioWarning)]
+    assert bool(warned) == (path.stem == "wide"), [str(w.message) for w in warned]
+
+
+def test_benchmark_scenarios_are_all_listed():
+    assert {p.stem for p in BENCHMARK_SCENARIOS} == set(SIZES)
