@@ -496,6 +496,7 @@ def test_train_command_smoke(tmp_path, capsys, monkeypatch):
                  "--seed", "2", "--rrd", str(rrd), "--demos", "1", "--set", "drqn.cross_restarts=1",
                  "predictor.steps=40"]) == 0
     monkeypatch.undo()
+    assert "training tiny (6 configurations): shared DRQN, " in capsys.readouterr().out  # the budget, before the run
     meta = load_bank(out, parse_scenario(TINY)).meta
     assert meta["seed"] == 2 and meta["train_config"]["drqn"]["demo_episodes"] == 1
     assert meta["train_config"]["drqn"]["pretrain_episodes"] == 16

@@ -366,6 +366,29 @@ def test_derived_drqn_budget_gives_each_theta_its_rounds_when_a_shared_drqn_samp
     assert derived(model="shared", theta_batch=12) == round(0.08 * world.n_masks * world.n_free * 30 * 3)
 
 
+def test_the_budget_line_says_where_the_iterations_come_from():
+    """``percept train`` prints, before a run, the iterations and their derivation: the product of the
+    scenario's sizes, whether a bound took over, the extra rounds, the networks; iterations set by hand say so."""
+    from inference.training.config import describe_budget
+
+    grid = "#######\n#S1234#\n#.....#\n#5...H#\n#######"
+    cells = "".join(f'[cells.{c}]\noptions = ["empty", "wall"]\n' for c in "12345")
+    scenario = parse_scenario(f'name = "five"\ngrid = """\n{grid}\n"""\n{cells}[episode]\nhorizon = 30\n')
+    world = scenario.world
+    plain = round(0.08 * world.n_masks * world.n_free * 30)
+    line = describe_budget(scenario, preset("full", seed=0, drqn={"min_iterations": 1, "theta_batch": 8}))
+    product = f"0.08 · {world.n_masks} rescued sets · {world.n_free} cells · horizon 30 · 4 (⌈Θ / 8⌉) = {4 * plain}"
+    assert line.startswith(f"five (32 configurations): shared DRQN, {4 * plain} iterations ({product})"), line
+    assert f"then up to 2 more rounds of {round(0.25 * 4 * plain)}" in line and line.endswith("per-θ predictors, 600 steps")
+    cap = plain // 2
+    capped = describe_budget(scenario, preset("full", seed=0, drqn={"min_iterations": 1, "max_iterations": cap}))
+    assert (f"{cap} iterations (0.08 · {world.n_masks} rescued sets · {world.n_free} cells · horizon 30 = {plain}, at the "
+            f"cap of {cap})") in capped
+    floor = describe_budget(scenario, preset("full", seed=0, drqn={"min_iterations": 2 * plain, "extra_rounds": 0}))
+    assert f"= {plain}, raised to the floor of {2 * plain})" in floor and "more round" not in floor
+    assert "77 iterations (as set)" in describe_budget(scenario, preset("full", seed=0, drqn={"iterations": 77}))
+
+
 def test_epsilon_boltzmann_collection_explores_then_draws_from_pi(tiny):
     """The ``epsilon-boltzmann`` collecting policy takes the uniform action ⌊4u/ε⌋ where u < ε, as
     ε-greedy does, and elsewhere draws from softmax(η Q) with u rescaled: at ε = 0 it is the

@@ -400,12 +400,41 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     d = config.drqn
     if d.iterations > 0:
         return config
+    return config.replace(drqn={"iterations": int(min(max(_derived_iterations(scenario, d), d.min_iterations),
+                                                      d.max_iterations))})
+
+
+def _derived_iterations(scenario: Scenario, d: DRQNConfig) -> int:
+    """The DRQN's iterations of :func:`resolve` before the bounds."""
     world = scenario.world
     n = d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon
     if d.model == "shared":
         n *= theta_epoch(scenario.n_theta, d.theta_batch)  # each iteration serves theta_batch of the Θ configurations
-    n = round(n)
-    return config.replace(drqn={"iterations": int(min(max(n, d.min_iterations), d.max_iterations))})
+    return round(n)
+
+
+def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
+    """One line on what ``config`` will train for ``scenario`` and where its DRQN budget comes from (printed
+    before a run, so that a long one says why it is long)."""
+    resolved = resolve(scenario, config)
+    d, p = resolved.drqn, resolved.predictor
+    if config.drqn.iterations > 0:
+        why = "as set"
+    else:
+        world, epoch = scenario.world, theta_epoch(scenario.n_theta, d.theta_batch) if d.model == "shared" else 1
+        n = _derived_iterations(scenario, d)
+        why = (f"{d.iterations_per_state_step:g} · {world.n_masks} rescued sets · {world.n_free} cells · horizon "
+               f"{scenario.horizon}" + (f" · {epoch} (⌈Θ / {d.theta_batch}⌉)" if epoch > 1 else "") + f" = {n}")
+        if n > d.max_iterations:
+            why += f", at the cap of {d.max_iterations}"
+        elif n < d.min_iterations:
+            why += f", raised to the floor of {d.min_iterations}"
+    rounds = "round" if d.extra_rounds == 1 else "rounds"
+    extra = (f", then up to {d.extra_rounds} more {rounds} of {max(1, round(d.extra_frac * d.iterations))} for θ whose "
+             f"greedy return is below {d.min_return_ratio:g} of the planner's" if d.extra_rounds else "")
+    kind = {"shared": "shared", "members": "per-θ"}
+    return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "
+            f"({why}){extra}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")
 
 
 def resolved_config(scenario: Scenario, config: TrainConfig) -> dict:

@@ -85,7 +85,7 @@ def run(config: Config) -> int:
     from inference.bank import BankError, META_FILE
     from inference.supervised import is_trained_for, supervised_epochs, train_supervised_bank
     from inference.training import demonstrations, networks, preset
-    from inference.training.config import parse_overrides
+    from inference.training.config import describe_budget, parse_overrides
     from recorder import load_scenario
 
     from ..cli import CommandError
@@ -126,6 +126,8 @@ def run(config: Config) -> int:
                     preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
     except ValueError as e:
         raise CommandError(f"--set: {e}") from None
+    for job in jobs:
+        print(f"training {describe_budget(job.scenario, job.config)}", flush=True)
     try:
         banks = _train(config, jobs)
     except BankError as e:
