@@ -130,6 +130,11 @@ class DRQNConfig:
     """iterations of one such round, as a share of ``iterations``"""
 
     @property
+    def extra_round_iterations(self) -> int:
+        """Iterations of one round of the per-θ check: ``extra_frac · iterations``, at least 1."""
+        return max(1, round(self.extra_frac * self.iterations))
+
+    @property
     def replay_batch(self) -> int:
         """Replayed episodes per θ per gradient step of this kind of DRQN."""
         return self.shared_batch_episodes if self.model == "shared" else self.batch_episodes
@@ -404,13 +409,16 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
                                                       d.max_iterations))})
 
 
+def _visit_every(scenario: Scenario, d: DRQNConfig) -> int:
+    """Iterations between two visits of one θ: :func:`theta_epoch` for a shared DRQN (each iteration serves
+    ``theta_batch`` of the Θ configurations), 1 for per-θ members (every θ every iteration)."""
+    return theta_epoch(scenario.n_theta, d.theta_batch) if d.model == "shared" else 1
+
+
 def _derived_iterations(scenario: Scenario, d: DRQNConfig) -> int:
     """The DRQN's iterations of :func:`resolve` before the bounds."""
     world = scenario.world
-    n = d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon
-    if d.model == "shared":
-        n *= theta_epoch(scenario.n_theta, d.theta_batch)  # each iteration serves theta_batch of the Θ configurations
-    return round(n)
+    return round(d.iterations_per_state_step * world.n_masks * world.n_free * scenario.horizon * _visit_every(scenario, d))
 
 
 def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
@@ -421,8 +429,7 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
     if config.drqn.iterations > 0:
         why = "as set"
     else:
-        world, epoch = scenario.world, theta_epoch(scenario.n_theta, d.theta_batch) if d.model == "shared" else 1
-        n = _derived_iterations(scenario, d)
+        world, epoch, n = scenario.world, _visit_every(scenario, d), _derived_iterations(scenario, d)
         why = (f"{d.iterations_per_state_step:g} · {world.n_masks} rescued sets · {world.n_free} cells · horizon "
                f"{scenario.horizon}" + (f" · {epoch} (⌈Θ / {d.theta_batch}⌉)" if epoch > 1 else "") + f" = {n}")
         if n > d.max_iterations:
@@ -430,7 +437,7 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
         elif n < d.min_iterations:
             why += f", raised to the floor of {d.min_iterations}"
     rounds = "round" if d.extra_rounds == 1 else "rounds"
-    extra = (f", then up to {d.extra_rounds} more {rounds} of {max(1, round(d.extra_frac * d.iterations))} for θ whose "
+    extra = (f", then up to {d.extra_rounds} more {rounds} of {d.extra_round_iterations} for θ whose "
              f"greedy return is below {d.min_return_ratio:g} of the planner's" if d.extra_rounds else "")
     kind = {"shared": "shared", "members": "per-θ"}
     return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "

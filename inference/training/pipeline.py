@@ -435,7 +435,7 @@ class _Run:
         versions by that ratio, and a θ that has met it keeps the version that did (so a θ's result does
         not depend on which other θ train beside it). The planner serves only as the yardstick."""
         cfg = self.config.drqn
-        n_extra = max(1, round(cfg.extra_frac * cfg.iterations))
+        n_extra = cfg.extra_round_iterations
         ratio = self._greedy_ratio()
         best = self.best if self.best is not None else {"ratio": ratio, **self._snapshot()}
         for r in range(cfg.extra_rounds):
