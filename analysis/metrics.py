@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import polars as pl
 
 from . import results as R
@@ -81,7 +82,8 @@ def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
     ``learned`` and ``exact`` (behaviour modelled), ``trajectory`` and ``exact-blind`` (behaviour
     ignored), the ratio of each method to its limit, and the two gaps: ``gap_methods`` = learned −
     trajectory (what modelling behaviour buys the learned method) and ``gap_limits`` = exact −
-    exact-blind (what it can buy at most, given the data). One row per group of ``by``."""
+    exact-blind (what it can buy at most, given the data), and each ratio's 95 % interval over the recordings
+    (``learned/exact_lo`` / ``_hi``, :func:`ratio_interval`). One row per group of ``by``."""
     means = mean_p_true_1_100(frame, by=(*by, R.METHOD))
     names = [m for pair in COMPARISON_PAIRS for m in pair]
     missing = set(names) - set(means[R.METHOD].to_list())
@@ -91,12 +93,60 @@ def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
                                                              values="mean_p_true_1_100")
     if not by:
         wide = wide.select(names)
-    return wide.select(
+    out = wide.select(
         *by, *names,
         *[(pl.col(m) / pl.col(limit)).alias(f"{m}/{limit}") for m, limit in COMPARISON_PAIRS],
         (pl.col("learned") - pl.col("trajectory")).alias("gap_methods"),
         (pl.col("exact") - pl.col("exact-blind")).alias("gap_limits"),
     )
+    return out.join(_ratio_bands(frame, by), on=list(by)) if by else pl.concat([out, _ratio_bands(frame, by)], how="horizontal")
+
+
+def _ratio_bands(frame, by: Sequence[str]) -> pl.DataFrame:
+    """``{m}/{limit}_lo`` and ``_hi`` of every comparison pair: the 95 % interval of :func:`ratio_interval` over the
+    recordings both methods replayed (each recording's mean P(true θ) over steps 1..100, strata its true θ)."""
+    per = (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
+           .group_by(*by, R.METHOD, R.RECORDING).agg(pl.col(R.P_TRUE).mean().alias("_score"),
+                                                      pl.col(R.THETA_TRUE).first().alias("_theta"))
+           .pipe(R.collect))
+    rows = []
+    for key, group in (per.group_by(list(by), maintain_order=True) if by else [((), per)]):
+        row = dict(zip(by, key))
+        for m, limit in COMPARISON_PAIRS:
+            pair = (group.filter(pl.col(R.METHOD) == m)
+                    .join(group.filter(pl.col(R.METHOD) == limit), on=R.RECORDING, suffix="_limit"))
+            _, lo, hi = ratio_interval(pair["_score"].to_numpy(), pair["_score_limit"].to_numpy(),
+                                       pair["_theta"].fill_null(-1).to_numpy())
+            row |= {f"{m}/{limit}_lo": lo, f"{m}/{limit}_hi": hi}
+        rows.append(row)
+    return pl.DataFrame(rows)
+
+
+def ratio_interval(numer: np.ndarray, denom: np.ndarray, strata: np.ndarray | None = None, level: float = 0.95,
+                   n_boot: int = 4000, seed: int = 0) -> tuple[float, float, float]:
+    """A ratio of two methods' means over the same recordings (``numer`` [R] and ``denom`` [R], each
+    recording's score under each method, e.g. its mean P(true θ) over steps 1..horizon) with a ``level``
+    percentile interval of a paired bootstrap: the recordings are resampled with replacement, within each
+    stratum (``strata`` [R], e.g. the true θ, so every resample keeps the design's recordings per θ; recordings
+    alone in their stratum are pooled into one), and both means taken on the same resample. It measures how much the ratio owes to which recordings were
+    drawn, not how much to the models' training draw. Returns (ratio, lo, hi)."""
+    numer, denom = np.asarray(numer, dtype=np.float64), np.asarray(denom, dtype=np.float64)
+    if numer.shape != denom.shape or numer.ndim != 1 or len(numer) == 0:
+        raise ValueError(f"ratio_interval needs two score arrays of one length [R]; got {numer.shape} and {denom.shape}")
+    strata = np.zeros(len(numer), dtype=np.int64) if strata is None else np.asarray(strata)
+    if strata.shape != numer.shape:
+        raise ValueError(f"ratio_interval: strata {strata.shape} does not match the scores {numer.shape}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"ratio_interval: level must be in (0, 1), got {level}")
+    _, inverse, counts = np.unique(strata, return_inverse=True, return_counts=True)
+    alone = counts[inverse] == 1  # a stratum of one recording would never vary: those are pooled into one
+    groups = [np.flatnonzero((inverse == s) & ~alone) for s in range(len(counts))] + [np.flatnonzero(alone)]
+    gen = np.random.default_rng(seed)
+    idx = np.concatenate([members[gen.integers(0, len(members), size=(n_boot, len(members)))]
+                          for members in groups if len(members)], axis=1)
+    ratios = numer[idx].sum(1) / denom[idx].sum(1)  # [n_boot]: equal counts, so sums stand for means
+    lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2])
+    return float(numer.sum() / denom.sum()), float(lo), float(hi)
 
 
 def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:

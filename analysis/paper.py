@@ -88,9 +88,12 @@ class _Stages:
 
 def headline_sentence(row: dict) -> str:
     """One line of the paper's comparison from a row of :func:`analysis.metrics.comparison`."""
+    def ratio(name: str) -> str:  # with its interval over the recordings
+        return f"ratio {row[name]:.3f}, 95 % interval {row[name + '_lo']:.3f}-{row[name + '_hi']:.3f}"
+
     return (f"headline (mean P(true θ), steps 1-100): learned {row['learned']:.3f} vs exact {row['exact']:.3f} "
-            f"(ratio {row['learned/exact']:.3f}); trajectory {row['trajectory']:.3f} vs exact-blind "
-            f"{row['exact-blind']:.3f} (ratio {row['trajectory/exact-blind']:.3f}); modelling behaviour adds "
+            f"({ratio('learned/exact')}); trajectory {row['trajectory']:.3f} vs exact-blind "
+            f"{row['exact-blind']:.3f} ({ratio('trajectory/exact-blind')}); modelling behaviour adds "
             f"{row['gap_methods']:+.3f} (learned − trajectory) of an attainable {row['gap_limits']:+.3f} "
             f"(exact − exact-blind)")
 

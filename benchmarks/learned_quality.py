@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from analysis.metrics import ratio_interval
 from inference import run_batch
 from inference.bank import load_bank
 from inference.methods import make_method
@@ -41,15 +42,27 @@ def diagnostic_parser(doc: str) -> argparse.ArgumentParser:
     return parser
 
 
+def p_true_scores(traces, horizon: int) -> np.ndarray:
+    """Each recording's mean over steps 1..horizon of P(true θ) [R], its finished episode's last posterior
+    carried forward (``traces``: objects with ``posterior`` [T+1, Θ] and ``episode``)."""
+    scores = []
+    for tr in traces:
+        p = tr.posterior[:, tr.episode.ground_truth.theta]
+        scores.append(np.concatenate([p, np.full(max(0, horizon + 1 - len(p)), p[-1])])[1: horizon + 1].mean())
+    return np.array(scores)
+
+
 def mean_p_true(traces, horizon: int) -> float:
     """Mean over steps 1..horizon of the average over recordings of P(true θ), carrying each
     finished episode's last posterior forward."""
-    curves = []
-    for tr in traces:
-        p = tr.posterior[:, tr.episode.ground_truth.theta]
-        padded = np.concatenate([p, np.full(max(0, horizon + 1 - len(p)), p[-1])])[: horizon + 1]
-        curves.append(padded[1:])
-    return float(np.mean(curves))
+    return float(p_true_scores(traces, horizon).mean())
+
+
+def ratio_text(numer: np.ndarray, denom: np.ndarray, thetas: np.ndarray) -> str:
+    """``numer``'s mean over ``denom``'s (per-recording scores), with the 95 % interval of a paired
+    bootstrap over the recordings within each true θ (:func:`analysis.metrics.ratio_interval`)."""
+    ratio, lo, hi = ratio_interval(numer, denom, thetas)
+    return f"{ratio:.3f} (95 % interval over recordings {lo:.3f}-{hi:.3f})"
 
 
 def main() -> None:
@@ -77,6 +90,7 @@ def main() -> None:
             episodes = [read(p) for p in paths]
             blind = [ep.without_ground_truth() for ep in episodes]
             scores = {}
+            thetas = np.array([ep.ground_truth.theta for ep in episodes])
             variants = [("exact", {}), ("learned/categorical", {"likelihood": "categorical"})]
             variants += [("learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
                          for xi in args.xi]
@@ -87,13 +101,13 @@ def main() -> None:
                 traces = run_batch(method, blind, use_actions=args.use_actions)
                 for tr, ep in zip(traces, episodes, strict=True):
                     object.__setattr__(tr, "episode", ep)
-                scores[name] = mean_p_true(traces, scenario.horizon)
-                print(f"  {agent_name:7s} {name:20s} mean P(true θ) steps 1..{scenario.horizon}: {scores[name]:.4f}"
+                scores[name] = p_true_scores(traces, scenario.horizon)
+                print(f"  {agent_name:7s} {name:20s} mean P(true θ) steps 1..{scenario.horizon}: {scores[name].mean():.4f}"
                       f"  ({time.perf_counter() - t0:.1f} s for {len(paths)} recordings)")
             for name, _ in variants[1:]:
-                print(f"  {agent_name:7s} {name:20s} ratio to exact: {scores[name] / scores['exact']:.3f}")
+                print(f"  {agent_name:7s} {name:20s} ratio to exact: {ratio_text(scores[name], scores['exact'], thetas)}")
             for name, _ in blind_variants[1:]:
-                print(f"  {agent_name:7s} {name:20s} ratio to exact-blind: {scores[name] / scores['exact-blind']:.3f}")
+                print(f"  {agent_name:7s} {name:20s} ratio to exact-blind: {ratio_text(scores[name], scores['exact-blind'], thetas)}")
 
 
 if __name__ == "__main__":

@@ -34,17 +34,8 @@ from inference.methods import make_method
 from inference.training import demonstrations, networks, preset, train
 from inference.training.config import NETWORKS, parse_overrides
 from percept.heap import keep_freed_memory
+from learned_quality import p_true_scores, ratio_text
 from recorder import load_scenario, make_agent, read, record
-
-def mean_p_true(traces, horizon: int) -> float:
-    """Mean over steps 1..horizon of the average over recordings of P(true θ), a finished episode's
-    last posterior carried forward (as benchmarks/learned_quality.py)."""
-    curves = []
-    for tr, ep in traces:
-        p = tr.posterior[:, ep.ground_truth.theta]
-        curves.append(np.concatenate([p, np.full(max(0, horizon + 1 - len(p)), p[-1])])[1: horizon + 1])
-    return float(np.mean(curves))
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -94,10 +85,13 @@ def main() -> None:
             method = make_method(name, scenario, bank=args.out)
             t0 = time.perf_counter()
             traces = run_batch(method, blind)
-            scores[name] = mean_p_true(zip(traces, episodes, strict=True), scenario.horizon)
+            for tr, ep in zip(traces, episodes, strict=True):
+                object.__setattr__(tr, "episode", ep)
+            scores[name] = p_true_scores(traces, scenario.horizon)
             print(f"  {name:8s} mean P(true θ) steps 1..{scenario.horizon} on {len(paths)} planner recordings "
-                  f"(seed {args.record_seed}): {scores[name]:.4f} ({time.perf_counter() - t0:.1f} s)")
-    print(f"learned / exact: {scores['learned'] / scores['exact']:.3f}")
+                  f"(seed {args.record_seed}): {scores[name].mean():.4f} ({time.perf_counter() - t0:.1f} s)")
+    thetas = np.array([ep.ground_truth.theta for ep in episodes])
+    print(f"learned / exact: {ratio_text(scores['learned'], scores['exact'], thetas)}")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,8 @@ def test_quick_experiment_comparison_puts_each_method_beside_its_limit(quick_exp
     assert abs(row["learned"] - means["learned"]) < 1e-12 and abs(row["exact-blind"] - means["exact-blind"]) < 1e-12
     assert abs(row["trajectory/exact-blind"] - means["trajectory"] / means["exact-blind"]) < 1e-12
     assert row["gap_limits"] > 0.2  # the planner's behaviour carries information the observations alone do not
+    for pair in ("learned/exact", "trajectory/exact-blind"):  # each ratio within its interval over the recordings
+        assert row[f"{pair}_lo"] < row[pair] < row[f"{pair}_hi"]
 
 
 def test_sharper_model_eta_identifies_theta_better(quick_experiment):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import polars as pl
+import pytest
 from polars.testing import assert_frame_equal
 
 from analysis import metrics as M
@@ -56,6 +57,75 @@ def test_confidence_band_stays_inside_0_1_near_certainty():
     row = M.p_true_by_step(frame, [0]).row(0, named=True)
     assert np.mean(values) + 1.96 * np.std(values, ddof=1) / np.sqrt(50) > 1.0  # the normal band would cross 1
     assert 0.0 <= row["mean_p_true_lo"] < row["mean_p_true"] < row["mean_p_true_hi"] <= 1.0
+
+
+def test_ratio_interval_is_paired():
+    """Scores in a fixed ratio recording by recording give that ratio in every resample (a paired bootstrap);
+    the point estimate is the ratio of the means."""
+    gen = np.random.default_rng(0)
+    denom = gen.uniform(0.05, 0.9, 60)
+    ratio, lo, hi = M.ratio_interval(0.9 * denom, denom)
+    assert np.isclose(ratio, 0.9) and np.isclose(lo, 0.9) and np.isclose(hi, 0.9)
+
+
+def test_ratio_interval_resamples_within_strata():
+    """Recordings alike within each stratum: a resample within strata keeps the sums, so no spread; resampled
+    across strata the same recordings do spread."""
+    numer, denom, strata = np.ones(6), np.array([1.0, 1, 1, 2, 2, 2]), np.array([0, 0, 0, 1, 1, 1])
+    ratio, lo, hi = M.ratio_interval(numer, denom, strata)
+    assert np.isclose(ratio, 6 / 9) and np.isclose(lo, 6 / 9) and np.isclose(hi, 6 / 9)
+    _, lo, hi = M.ratio_interval(numer, denom)
+    assert lo < 6 / 9 < hi
+    _, lo_alone, hi_alone = M.ratio_interval(numer, denom, np.arange(6))  # one recording per stratum: pooled
+    assert (lo_alone, hi_alone) == (lo, hi)
+
+
+def test_ratio_interval_narrows_with_more_recordings():
+    """Noisy paired scores: the estimate lies inside its interval, and 16× the recordings make the interval about
+    4× narrower."""
+    gen = np.random.default_rng(1)
+    widths = []
+    for n in (50, 800):
+        denom = gen.uniform(0.05, 0.9, n)
+        numer = np.clip(0.8 * denom + gen.normal(0, 0.1, n), 0, 1)
+        ratio, lo, hi = M.ratio_interval(numer, denom, gen.integers(0, 5, n), seed=2)
+        assert lo < ratio < hi
+        widths.append(hi - lo)
+    assert 2.5 < widths[0] / widths[1] < 6.5
+
+
+def test_ratio_interval_refuses_mismatched_scores():
+    with pytest.raises(ValueError, match="one length"):
+        M.ratio_interval(np.ones(3), np.ones(4))
+    with pytest.raises(ValueError, match="strata"):
+        M.ratio_interval(np.ones(3), np.ones(3), np.zeros(2))
+
+
+def comparison_frame(scale: dict[str, np.ndarray]) -> pl.DataFrame:
+    """Six one-step recordings (θ 0, 1, 0, 1, 0, 1) of each comparison method; each recording's P(true θ)
+    is ``scale[method]`` times a base value of that recording."""
+    base = np.array([0.2, 0.4, 0.6, 0.3, 0.5, 0.7])
+    rows = []
+    for method, k in scale.items():
+        for i, b in enumerate(base):
+            for step in (0, 1):
+                rows.append({R.RECORDING: f"r{i}", R.METHOD: method, R.ETA: 1.0, R.USE_ACTIONS: False, R.STEP: step,
+                             R.N_STEPS: 1, R.THETA_TRUE: i % 2, R.P_TRUE: float(k[i] * b if step else 0.5)})
+    return pl.DataFrame(rows)
+
+
+def test_comparison_gives_each_ratio_its_interval_over_recordings():
+    """learned at 0.9 of exact on every recording: its interval is the point; trajectory's varying ratio to
+    exact-blind gets an interval around the ratio of the means."""
+    ones = np.ones(6)
+    row = M.comparison(comparison_frame({"exact": ones, "learned": 0.9 * ones, "exact-blind": ones,
+                                         "trajectory": np.array([0.5, 1.0, 0.7, 1.2, 0.6, 0.9])})).row(0, named=True)
+    assert np.isclose(row["learned/exact"], 0.9)
+    assert np.isclose(row["learned/exact_lo"], 0.9) and np.isclose(row["learned/exact_hi"], 0.9)
+    assert row["trajectory/exact-blind_lo"] < row["trajectory/exact-blind"] < row["trajectory/exact-blind_hi"]
+    by_eta = M.comparison(comparison_frame({"exact": ones, "learned": 0.9 * ones, "exact-blind": ones,
+                                            "trajectory": ones}), by=[R.ETA])
+    assert by_eta[R.ETA].to_list() == [1.0] and np.isclose(by_eta["learned/exact_hi"][0], 0.9)
 
 
 def test_headline_table():
