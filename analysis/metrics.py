@@ -99,7 +99,8 @@ def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
         (pl.col("learned") - pl.col("trajectory")).alias("gap_methods"),
         (pl.col("exact") - pl.col("exact-blind")).alias("gap_limits"),
     )
-    return out.join(_ratio_bands(frame, by), on=list(by)) if by else pl.concat([out, _ratio_bands(frame, by)], how="horizontal")
+    bands = _ratio_bands(frame, by)
+    return out.join(bands, on=list(by)) if by else pl.concat([out, bands], how="horizontal")
 
 
 def _ratio_bands(frame, by: Sequence[str]) -> pl.DataFrame:
@@ -127,9 +128,10 @@ def ratio_interval(numer: np.ndarray, denom: np.ndarray, strata: np.ndarray | No
     """A ratio of two methods' means over the same recordings (``numer`` [R] and ``denom`` [R], each
     recording's score under each method, e.g. its mean P(true θ) over steps 1..horizon) with a ``level``
     percentile interval of a paired bootstrap: the recordings are resampled with replacement, within each
-    stratum (``strata`` [R], e.g. the true θ, so every resample keeps the design's recordings per θ; recordings
-    alone in their stratum are pooled into one), and both means taken on the same resample. It measures how much the ratio owes to which recordings were
-    drawn, not how much to the models' training draw. Returns (ratio, lo, hi)."""
+    stratum (``strata`` [R], e.g. the true θ, so every resample keeps the design's recordings per θ;
+    recordings alone in their stratum are pooled into one), and both means taken on the same resample. It
+    measures how much the ratio owes to which recordings were drawn, not how much to the models' training
+    draw. Returns (ratio, lo, hi)."""
     numer, denom = np.asarray(numer, dtype=np.float64), np.asarray(denom, dtype=np.float64)
     if numer.shape != denom.shape or numer.ndim != 1 or len(numer) == 0:
         raise ValueError(f"ratio_interval needs two score arrays of one length [R]; got {numer.shape} and {denom.shape}")
@@ -141,10 +143,15 @@ def ratio_interval(numer: np.ndarray, denom: np.ndarray, strata: np.ndarray | No
     _, inverse, counts = np.unique(strata, return_inverse=True, return_counts=True)
     alone = counts[inverse] == 1  # a stratum of one recording would never vary: those are pooled into one
     groups = [np.flatnonzero((inverse == s) & ~alone) for s in range(len(counts))] + [np.flatnonzero(alone)]
+    groups = [members for members in groups if len(members)]
     gen = np.random.default_rng(seed)
-    idx = np.concatenate([members[gen.integers(0, len(members), size=(n_boot, len(members)))]
-                          for members in groups if len(members)], axis=1)
-    ratios = numer[idx].sum(1) / denom[idx].sum(1)  # [n_boot]: equal counts, so sums stand for means
+    ratios = []
+    for start in range(0, n_boot, 500):  # 500 resamples at a time: memory 500 · R indices, whatever R
+        k = min(500, n_boot - start)
+        idx = np.concatenate([members[gen.integers(0, len(members), size=(k, len(members)))] for members in groups],
+                             axis=1)
+        ratios.append(numer[idx].sum(1) / denom[idx].sum(1))  # equal counts, so sums stand for means
+    ratios = np.concatenate(ratios)
     lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2])
     return float(numer.sum() / denom.sum()), float(lo), float(hi)
 
