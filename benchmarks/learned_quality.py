@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from analysis.metrics import ratio_interval
+import inference.learned  # noqa: F401  registers the drqn agent (for --agents drqn alone)
 from inference import run_batch
 from inference.bank import load_bank
 from inference.methods import make_method
@@ -90,7 +91,7 @@ def main() -> None:
             episodes = [read(p) for p in paths]
             blind = [ep.without_ground_truth() for ep in episodes]
             scores = {}
-            thetas = np.array([ep.ground_truth.theta for ep in episodes])
+            truth = np.array([ep.ground_truth.theta for ep in episodes])  # for scoring only
             variants = [("exact", {}), ("learned/categorical", {"likelihood": "categorical"})]
             variants += [("learned/paper" + ("" if xi is None else f" ξ={xi:g}"), {"likelihood": "paper", "xi": xi})
                          for xi in args.xi]
@@ -105,9 +106,9 @@ def main() -> None:
                 print(f"  {agent_name:7s} {name:20s} mean P(true θ) steps 1..{scenario.horizon}: {scores[name].mean():.4f}"
                       f"  ({time.perf_counter() - t0:.1f} s for {len(paths)} recordings)")
             for name, _ in variants[1:]:
-                print(f"  {agent_name:7s} {name:20s} ratio to exact: {ratio_text(scores[name], scores['exact'], thetas)}")
+                print(f"  {agent_name:7s} {name:20s} ratio to exact: {ratio_text(scores[name], scores['exact'], truth)}")
             for name, _ in blind_variants[1:]:
-                print(f"  {agent_name:7s} {name:20s} ratio to exact-blind: {ratio_text(scores[name], scores['exact-blind'], thetas)}")
+                print(f"  {agent_name:7s} {name:20s} ratio to exact-blind: {ratio_text(scores[name], scores['exact-blind'], truth)}")
 
 
 if __name__ == "__main__":

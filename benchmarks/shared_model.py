@@ -90,8 +90,8 @@ def main() -> None:
             scores[name] = p_true_scores(traces, scenario.horizon)
             print(f"  {name:8s} mean P(true θ) steps 1..{scenario.horizon} on {len(paths)} planner recordings "
                   f"(seed {args.record_seed}): {scores[name].mean():.4f} ({time.perf_counter() - t0:.1f} s)")
-    thetas = np.array([ep.ground_truth.theta for ep in episodes])
-    print(f"learned / exact: {ratio_text(scores['learned'], scores['exact'], thetas)}")
+    truth = np.array([ep.ground_truth.theta for ep in episodes])  # for scoring only
+    print(f"learned / exact: {ratio_text(scores['learned'], scores['exact'], truth)}")
 
 
 if __name__ == "__main__":
