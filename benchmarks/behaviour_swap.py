@@ -36,7 +36,6 @@ Usage: python benchmarks/behaviour_swap.py --scenario FILE --bank DIR [--episode
 from __future__ import annotations
 
 from dataclasses import replace
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -170,8 +169,7 @@ def behaviour_swap(scenario, bank: str | None, episodes: int, seed: int, theta_s
     blind = [r.without_ground_truth() for r in recordings]  # the methods never see θ
 
     def score(posteriors):
-        return mean_p_true([SimpleNamespace(posterior=p, episode=r) for p, r in zip(posteriors, recordings)],
-                           scenario.horizon)
+        return mean_p_true(posteriors, recordings, scenario.horizon)
 
     learned, exact = make_method("learned", scenario, bank=bank), make_method("exact", scenario)
     out = {"recordings": len(recordings),

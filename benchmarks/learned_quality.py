@@ -43,20 +43,19 @@ def diagnostic_parser(doc: str) -> argparse.ArgumentParser:
     return parser
 
 
-def p_true_scores(traces, horizon: int) -> np.ndarray:
+def p_true_scores(posteriors, episodes, horizon: int) -> np.ndarray:
     """Each recording's mean over steps 1..horizon of P(true θ) [R], its finished episode's last posterior
-    carried forward (``traces``: objects with ``posterior`` [T+1, Θ] and ``episode``)."""
+    carried forward (``posteriors``: each recording's [T+1, Θ]; ``episodes``: the recordings, for their θ)."""
     scores = []
-    for tr in traces:
-        p = tr.posterior[:, tr.episode.ground_truth.theta]
+    for post, ep in zip(posteriors, episodes, strict=True):
+        p = post[:, ep.ground_truth.theta]
         scores.append(np.concatenate([p, np.full(max(0, horizon + 1 - len(p)), p[-1])])[1: horizon + 1].mean())
     return np.array(scores)
 
 
-def mean_p_true(traces, horizon: int) -> float:
-    """Mean over steps 1..horizon of the average over recordings of P(true θ), carrying each
-    finished episode's last posterior forward."""
-    return float(p_true_scores(traces, horizon).mean())
+def mean_p_true(posteriors, episodes, horizon: int) -> float:
+    """Mean over steps 1..horizon of the average over recordings of P(true θ) (:func:`p_true_scores`)."""
+    return float(p_true_scores(posteriors, episodes, horizon).mean())
 
 
 def ratio_text(numer: np.ndarray, denom: np.ndarray, thetas: np.ndarray) -> str:
@@ -100,9 +99,7 @@ def main() -> None:
                 method = make_method(name.split("/")[0], scenario, bank=args.bank, **kwargs)
                 t0 = time.perf_counter()
                 traces = run_batch(method, blind, use_actions=args.use_actions)
-                for tr, ep in zip(traces, episodes, strict=True):
-                    object.__setattr__(tr, "episode", ep)
-                scores[name] = p_true_scores(traces, scenario.horizon)
+                scores[name] = p_true_scores([t.posterior for t in traces], episodes, scenario.horizon)
                 print(f"  {agent_name:7s} {name:20s} mean P(true θ) steps 1..{scenario.horizon}: {scores[name].mean():.4f}"
                       f"  ({time.perf_counter() - t0:.1f} s for {len(paths)} recordings)")
             for name, _ in variants[1:]:

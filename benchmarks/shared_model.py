@@ -85,9 +85,7 @@ def main() -> None:
             method = make_method(name, scenario, bank=args.out)
             t0 = time.perf_counter()
             traces = run_batch(method, blind)
-            for tr, ep in zip(traces, episodes, strict=True):
-                object.__setattr__(tr, "episode", ep)
-            scores[name] = p_true_scores(traces, scenario.horizon)
+            scores[name] = p_true_scores([t.posterior for t in traces], episodes, scenario.horizon)
             print(f"  {name:8s} mean P(true θ) steps 1..{scenario.horizon} on {len(paths)} planner recordings "
                   f"(seed {args.record_seed}): {scores[name].mean():.4f} ({time.perf_counter() - t0:.1f} s)")
     truth = np.array([ep.ground_truth.theta for ep in episodes])  # for scoring only
