@@ -250,6 +250,9 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
     if len(starts) > 1:
         raise fail("grid", f"has {len(starts)} start cells 'S'; exactly one is needed")
 
+    if not digits_seen:
+        raise fail("grid", "has no uncertain cell (a digit 1-9 with a [cells.N] table): with one configuration "
+                           "there is nothing to infer")
     cells_doc = doc.get("cells", {})
     if not isinstance(cells_doc, dict):
         raise fail("cells", "must be a table of [cells.N] tables")
@@ -264,7 +267,10 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
         if not isinstance(table, dict) or set(table) != {"options"}:
             raise fail(f"[cells.{label}]", "must hold exactly one key, 'options'")
         options = table["options"]
-        if not isinstance(options, list) or len(options) < 2:
+        if not isinstance(options, list):
+            raise fail(f"cells.{label}.options", f"must be a list of option names such as [\"empty\", \"wall\"], "
+                                                 f"got {options!r}")
+        if len(options) < 2:
             raise fail(f"cells.{label}.options", "needs two or more options")
         for option in options:
             if option not in CELL_OPTIONS:
@@ -288,12 +294,13 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
             if not math.isfinite(value):
                 raise fail(f"{table}.{key}", f"must be a finite number, got {value!r}")
 
-    for field in ("dynamics.p_intended", "observation.p_correct", "reward.gamma"):
+    for field in ("dynamics.p_intended", "observation.p_correct"):
         table, key = field.split(".")
         if not 0.0 <= values[table][key] <= 1.0:
             raise fail(field, f"must lie in [0, 1], got {values[table][key]}")
-    if values["reward"]["gamma"] >= 1.0:
-        raise fail("reward.gamma", "must be below 1 for value iteration to converge")
+    if not 0.0 <= values["reward"]["gamma"] <= _RANGES["reward.gamma"][1]:
+        raise fail("reward.gamma", f"must lie in [0, {_RANGES['reward.gamma'][1]:g}] (below 1 for value iteration "
+                                   f"to converge in few sweeps), got {values['reward']['gamma']!r}")
     horizon = values["episode"]["horizon"]
     if not isinstance(horizon, int) or horizon < 1:
         raise fail("episode.horizon", f"must be an integer of at least 1, got {horizon!r}")

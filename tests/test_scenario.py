@@ -61,6 +61,8 @@ def test_defaults_fill_missing_tables():
     (lambda t: t + '[cells.7]\noptions = ["empty", "wall"]\n', "[cells.7]: has no digit '7'"),
     (lambda t: t.replace('["empty", "wall"]', '["empty"]'), "cells.1.options: needs two or more options"),
     (lambda t: t.replace('["empty", "wall"]', '["empty", "lava"]'), "cells.1.options: unknown option 'lava'"),
+    (lambda t: t.replace('["empty", "wall"]', '"empty,wall"'), "cells.1.options: must be a list of option names"),
+    (lambda t: t.replace("#S1H#", "#S.H#").split("[cells")[0], "grid: has no uncertain cell"),
     (lambda t: t + "[dynamics]\np_intended = 1.5\n", "dynamics.p_intended: must lie in [0, 1]"),
     (lambda t: t + "[observation]\np_correct = -0.1\n", "observation.p_correct: must lie in [0, 1]"),
     (lambda t: t + "[episode]\nhorizon = 0\n", "episode.horizon: must be an integer of at least 1"),
@@ -75,6 +77,7 @@ def test_defaults_fill_missing_tables():
     (lambda t: t + "[human]\neta = nan\n", "human.eta: must be a finite number"),
     (lambda t: t + "[human]\neta = inf\n", "human.eta: must be a finite number"),
     (lambda t: t + "[reward]\ngamma = 0.9999\n", "reward.gamma: must lie in [0, 0.999]"),
+    (lambda t: t + "[reward]\ngamma = -0.5\n", "reward.gamma: must lie in [0, 0.999]"),
     (lambda t: t + "[episode]\nhorizon = 100000000000\n", "episode.horizon: must lie in [1, 1e+07]"),
 ])
 def test_bad_scenarios_name_the_file_and_field(edit, message):
