@@ -197,8 +197,11 @@ def _prior(prior: np.ndarray | None, n_theta: int) -> np.ndarray:
     if prior is None:
         return np.full(n_theta, -np.log(n_theta))
     prior = np.asarray(prior, dtype=np.float64)
-    if prior.shape != (n_theta,) or (prior < 0).any() or not np.isfinite(prior).all() or prior.sum() <= 0:
-        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive sum, got shape {prior.shape}")
+    with np.errstate(over="ignore"):
+        total = prior.sum() if prior.shape == (n_theta,) else np.nan
+    if prior.shape != (n_theta,) or (prior < 0).any() or not np.isfinite(prior).all() or not 0 < total < np.inf:
+        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive, finite sum, got "
+                         f"{'shape ' + str(prior.shape) if prior.shape != (n_theta,) else 'sum ' + str(total)}")
     with np.errstate(divide="ignore"):
         return np.log(prior / prior.sum())
 
@@ -281,7 +284,7 @@ def _run_sorted(method: Method, eps: list[Episode], log_prior: np.ndarray, use_a
     if lost.any():  # in float64 where the method has it (exact: a path float32 underflowed), else an error
         precise = _precise(method)
         if precise is None:
-            _check_possible(cum, lengths, eps)
+            _check_possible(cum, lengths, eps, method, log_prior)
         again = np.flatnonzero(lost)
         redone = dict(zip(again.tolist(), _run_sorted(precise, [eps[i] for i in again], log_prior, use_actions, cells)))
     with np.errstate(invalid="ignore"):  # the rows redone above are all -inf here
@@ -321,16 +324,26 @@ def _precise(method: Method) -> Method | None:
     return None if precise is None else precise()
 
 
-def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps) -> None:
+def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps, method: Method | None = None,
+                    log_prior: np.ndarray | None = None) -> None:
     """A :class:`RecordingError` naming the first step (and, at it, the first recording) at which no
-    configuration explains a recording: ``cum`` [T+1, n, Θ] all -inf there."""
+    configuration explains a recording: ``cum`` [T+1, n, Θ] all -inf there. The message names what else may
+    rule the step out: the behaviour model of ``method`` (a sharp Boltzmann person never makes some moves) and a
+    prior that gives some θ no weight."""
     impossible = _impossible_steps(cum, lengths)  # [T+1, n]
     if impossible.any():
         k, i = np.unravel_index(int(np.argmax(impossible)), impossible.shape)
         ep = eps[i]
         r, c = ep.observations[k]
+        why = ""
+        eta = getattr(method, "eta", None)
+        if eta is not None and getattr(method, "behaviour", "boltzmann") == "boltzmann":
+            why += (f"; or the behaviour model, as sharp as η = {eta:g}, gives the move that led here no probability "
+                    f"(exact-blind, whose person acts uniformly, or a smaller --eta reads it)")
+        if log_prior is not None and np.isneginf(log_prior).any():
+            why += f"; the prior gives {int(np.isneginf(log_prior).sum())} of the {len(log_prior)} configurations no weight"
         raise RecordingError(f"{ep.path}: step {k}: observation ({r}, {c}) is impossible under every configuration "
-                             f"of {ep.scenario.name!r} given the steps before it")
+                             f"of {ep.scenario.name!r} given the steps before it{why}")
 
 
 def _log_evidence_and_posterior(cum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

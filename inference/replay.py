@@ -62,6 +62,8 @@ def parse_prior(spec: str | None, n_theta: int | None):
         return None
     path = Path(spec)
     where = f"--prior {spec}"
+    if not path.is_file() and (path.suffix == ".json" or "/" in spec):
+        raise ValueError(f"{where}: no such file (the weights are comma-separated numbers or a JSON file)")
     try:
         if path.is_file():
             values = json.loads(path.read_bytes().decode("utf-8"))
@@ -70,8 +72,10 @@ def parse_prior(spec: str | None, n_theta: int | None):
         prior = np.asarray(values, dtype=np.float64)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError, TypeError) as e:
         raise ValueError(f"{where}: expected comma-separated weights or a JSON list of numbers ({e})") from None
-    if prior.ndim != 1 or not np.isfinite(prior).all() or (prior < 0).any() or prior.sum() <= 0:
-        raise ValueError(f"{where}: weights must be finite, non-negative numbers with a positive sum")
+    with np.errstate(over="ignore"):
+        total = prior.sum() if prior.ndim == 1 else np.nan
+    if prior.ndim != 1 or not np.isfinite(prior).all() or (prior < 0).any() or not 0 < total < np.inf:
+        raise ValueError(f"{where}: weights must be finite, non-negative numbers with a positive, finite sum")
     if n_theta is not None and prior.shape != (n_theta,):
         raise ValueError(f"--prior has {prior.size} values, the scenario has {n_theta} configurations")
     return prior
@@ -162,6 +166,28 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
     return pl.concat(frames, how="diagonal_relaxed"), traces
 
 
+def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int, strict: bool, on_skip):
+    """``replayer.replay`` of one group; where a recording is impossible under the method (every θ rules a step
+    out) and not ``strict``, the group again one recording at a time, each such recording passed to
+    ``on_skip(path, message)`` and left out, so one recording does not cost the others their results."""
+    try:
+        return replayer.replay(key, eps, block_size)
+    except RecordingError:
+        if strict:
+            raise
+    frames, traces = [], []
+    for ep in eps:
+        try:
+            f, t = replayer.replay(key, [ep], block_size)
+        except RecordingError as e:
+            if on_skip is not None:
+                on_skip(ep.path, f"skipped {e}")
+            continue
+        frames.extend(f)
+        traces.extend(t)
+    return frames, traces
+
+
 def iter_replay(paths, method: str, eta: float | None = None, use_actions: bool = False, prior: str | None = None,
                 block_size: int = 512, strict: bool = False, quiet: bool = False, on_skip=None, **method_options):
     """Read, check and replay the recordings at ``paths`` ``block_size`` files at a time, so memory is
@@ -182,8 +208,9 @@ def iter_replay(paths, method: str, eta: float | None = None, use_actions: bool 
                 check_replay_size(episodes)
                 frames, traces = [], []
                 for key, eps in replayer.groups(episodes).items():
-                    f, t = replayer.replay(key, eps, block_size)
+                    f, t = _replay_or_skip(replayer, key, eps, block_size, strict, on_skip)
                     frames.extend(f)
                     traces.extend(t)
-                yield pl.concat(frames, how="diagonal_relaxed"), traces
+                if frames:
+                    yield pl.concat(frames, how="diagonal_relaxed"), traces
             bar.update(len(block))

@@ -322,7 +322,7 @@ def test_unreadable_files_in_a_folder_are_skipped_by_name(capsys, monkeypatch, b
     captured = capsys.readouterr()
     for name in ("empty", "no_observation", "teleport"):
         assert f"skipped {folder / name}.mcap" in captured.err
-    assert "for 1 recordings" in captured.out and "(3 unreadable skipped)" in captured.out
+    assert "for 1 recordings" in captured.out and "(3 skipped)" in captured.out
     refused(capsys, monkeypatch, box, ["infer", folder, "--out", box.out / "s.parquet", "--strict"], "empty.mcap")
 
 

@@ -263,3 +263,64 @@ def test_recordings_and_banks_read_from_fsspec_urls(tiny_recordings, tiny_bank, 
         assert len(err) == 1 and "nosuchfs://b/bank.json: cannot read (no filesystem" in err[0], err
     finally:
         fs.rm("/percept-test", recursive=True)
+
+
+SHARP = """
+name = "sharp"
+grid = '''
+######
+#S..1#
+#.##.#
+#...H#
+######
+'''
+[cells.1]
+options = ["empty", "wall"]
+[dynamics]
+p_intended = 1.0
+[observation]
+p_correct = 1.0
+[human]
+eta = 1000.0
+"""
+
+
+def test_a_recording_no_theta_explains_is_skipped_and_named(tmp_path, capsys):
+    """With deterministic moves and readings and a person at η = 1000, a random walker's moves are ones the
+    behaviour model never makes: `percept infer` leaves that recording out with a warning that names the file
+    and η (not only the observation), and still writes the planner recordings' posteriors beside it."""
+    path = tmp_path / "sharp.toml"
+    path.write_text(SHARP)
+    for agent in ("planner", "random"):
+        assert main(["record", "--scenario", str(path), "--agent", agent, "--episodes", "1", "--theta", "0",
+                     "--seed", "3", "--out", str(tmp_path / agent)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "r.parquet"
+    assert main(["infer", str(tmp_path / "planner"), str(tmp_path / "random"), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "for 1 recordings" in captured.out and "(1 skipped)" in captured.out
+    assert "random" in captured.err and "η = 1000" in captured.err and "exact-blind" in captured.err
+    frame = pl.read_parquet(out)
+    assert frame[R.RECORDING].unique().to_list() == [str(p) for p in (tmp_path / "planner").glob("*.mcap")]
+    assert main(["infer", str(tmp_path / "random"), "--method", "exact-blind", "--out", str(tmp_path / "b.parquet")]) == 0
+    capsys.readouterr()  # --strict keeps the old behaviour: the first such recording is an error
+    assert main(["infer", str(tmp_path / "random"), "--strict", "--out", str(tmp_path / "s.parquet")]) == 2
+    assert "is impossible under every configuration" in capsys.readouterr().err
+
+
+def test_prior_that_overflows_or_gives_no_weight_is_named(rescue, rescue_recordings):
+    """--prior weights whose sum overflows, or a file that is not there, are refused as such; where a step is
+    impossible under every θ, the error says how many θ the prior left out."""
+    from inference.replay import parse_prior
+
+    with pytest.raises(ValueError, match="finite sum"):
+        parse_prior("1e308,1e308", 2)
+    with pytest.raises(ValueError, match="no such file"):
+        parse_prior("missing_prior.json", 2)
+    ep = read(rescue_recordings[0]).without_ground_truth()
+    obs = ep.observations.copy()
+    obs[6] = rescue.world.cells_rc[np.abs(rescue.world.cells_rc - obs[5]).sum(axis=1).argmax()]  # a jump
+    prior = np.ones(rescue.n_theta)
+    prior[:3] = 0
+    with pytest.raises(RecordingError, match=f"the prior gives 3 of the {rescue.n_theta} configurations no weight"):
+        run_batch(ExactMethod(rescue), [replace(ep, observations=obs)], prior=prior)

@@ -145,7 +145,7 @@ def run(config: Config) -> int:
         writer.finish(config=resolved(config))
     summary = f"wrote {writer.rows} rows for {n_traces} recordings to {config.out}"
     if skipped:
-        summary += f" ({len(skipped)} unreadable skipped)"
+        summary += f" ({len(skipped)} skipped)"
     if last_p:
         summary += f"; mean P(true θ) at the last step: {sum(last_p) / len(last_p):.3f}"
     print(summary)
@@ -233,7 +233,7 @@ def _run_sharded(config: Config, inputs: list[Path]) -> int:
     summary = f"wrote {rows} rows for {recordings} recordings to {where}"
     skipped = sum(1 for r in results for _, m in r["skipped"] if m.startswith("skipped"))
     if skipped:
-        summary += f" ({skipped} unreadable skipped)"
+        summary += f" ({skipped} skipped)"
     if last:
         summary += f"; mean P(true θ) at the last step: {sum(last) / len(last):.3f}"
     print(summary + f"; {config.executor}: {len(results)} blocks of up to {config.block_size}, {executor.retries} retried")
