@@ -63,14 +63,52 @@ def write_report(out: Path, title: str, sections: list[tuple[str, str]], figures
     return path
 
 
-def report_from_results(sources, out: Path) -> Path:
-    """Figures and tables of any results parquet files (``percept report``)."""
-    lf = R.scan_results(sources)  # lazy: the statistics stream over the files
+def scenarios_of(sources) -> dict[str, list[Path]]:
+    """{scenario name: the results files of ``sources`` that hold rows of it}, read from each file's
+    scenario column alone."""
+    found: dict[str, list[Path]] = {}
+    for f in R.results_files(sources):
+        for name in pl.scan_parquet(f).select(R.SCENARIO).unique().collect()[R.SCENARIO].to_list():
+            found.setdefault(name, []).append(f)
+    return found
+
+
+def one_scenario(sources, scenario: str | None = None) -> pl.LazyFrame:
+    """The results of ``sources`` as one lazy frame of a single scenario: ``scenario``'s rows, or, where it is
+    None, those of the only scenario there is. A ValueError names the scenarios and their files where there
+    are several and none is chosen (their posteriors have different widths, and pooled statistics would mix
+    mazes) or where the chosen one is absent."""
+    found = scenarios_of(sources)
+    if scenario is None and len(found) > 1:
+        listed = "; ".join(f"{name} ({', '.join(map(str, files[:2]))}{', …' if len(files) > 2 else ''})"
+                           for name, files in found.items())
+        raise ValueError(f"the results hold {len(found)} scenarios: {listed}. A report covers one: pass "
+                         f"--scenario NAME, or the files of one scenario")
+    if scenario is not None and scenario not in found:
+        raise ValueError(f"--scenario {scenario}: not in the results (they hold {', '.join(found) or 'no rows'})")
+    if scenario is None or len(found) == 1:
+        return R.scan_results(sources)
+    parts = []
+    for f in found[scenario]:
+        part = pl.scan_parquet(f).filter(pl.col(R.SCENARIO) == scenario)
+        if isinstance(part.collect_schema()[R.POSTERIOR], pl.List):  # a file of several scenarios
+            width = part.select(pl.col(R.POSTERIOR).first().list.len()).collect().item()
+            part = part.with_columns(pl.col(R.POSTERIOR).list.to_array(width))
+        parts.append(part)
+    return parts[0] if len(parts) == 1 else pl.concat(parts, how="diagonal_relaxed")
+
+
+def report_from_results(sources, out: Path, scenario: str | None = None) -> Path:
+    """Figures and tables of any results parquet files (``percept report``), of one scenario (see
+    :func:`one_scenario`)."""
+    lf = one_scenario(sources, scenario)  # lazy: the statistics stream over the files
     out = Path(out)
     figures = F.standard_figures(lf, out)
     counts = (lf.group_by(R.METHOD).agg(pl.col(R.RECORDING).n_unique().alias("recordings"), pl.len().alias("rows"))
               .sort(R.METHOD).pipe(R.collect))
     preamble = "Inputs: " + ", ".join(f"`{s}`" for s in ([sources] if isinstance(sources, (str, Path)) else sources))
-    provenance = markdown_table(R.provenance_table(sources))
+    if scenario is not None:
+        preamble += f" (scenario `{scenario}`)"
+    provenance = markdown_table(R.provenance_table(sources if scenario is None else scenarios_of(sources)[scenario]))
     return write_report(out, "percept report", [("Inputs", markdown_table(counts)), ("Provenance", provenance),
                                                 *summary_sections(lf)], figures, preamble)

@@ -324,3 +324,23 @@ def test_prior_that_overflows_or_gives_no_weight_is_named(rescue, rescue_recordi
     prior[:3] = 0
     with pytest.raises(RecordingError, match=f"the prior gives 3 of the {rescue.n_theta} configurations no weight"):
         run_batch(ExactMethod(rescue), [replace(ep, observations=obs)], prior=prior)
+
+
+def test_report_of_results_of_several_scenarios_picks_one(tmp_path, tiny_recordings, rescue_recordings, capsys):
+    """Results of two scenarios (one `percept infer` over both, whose posterior column then has no fixed width)
+    are refused by `percept report` before anything is written, naming both; ``--scenario`` picks one, and
+    its tables are those of the results of that scenario alone."""
+    mixed, alone = tmp_path / "mixed.parquet", tmp_path / "tiny.parquet"
+    tiny_dir = tiny_recordings[0].parent
+    assert main(["infer", str(tiny_dir), str(rescue_recordings[0].parent), "--out", str(mixed)]) == 0
+    assert main(["infer", str(tiny_dir), "--out", str(alone)]) == 0
+    capsys.readouterr()
+    assert main(["report", str(mixed), "--out", str(tmp_path / "refused")]) == 2
+    err = capsys.readouterr().err
+    assert "2 scenarios" in err and "rescue" in err and "tiny" in err and "--scenario" in err
+    assert not (tmp_path / "refused").exists()
+    assert main(["report", str(mixed), "--scenario", "nope", "--out", str(tmp_path / "nope")]) == 2
+    assert main(["report", str(mixed), "--scenario", "tiny", "--out", str(tmp_path / "picked")]) == 0
+    assert main(["report", str(alone), "--out", str(tmp_path / "one")]) == 0
+    tables = lambda folder: (folder / "report.md").read_text().split("\n## ")[3:]  # noqa: E731  past inputs, provenance
+    assert len(tables(tmp_path / "one")) >= 4 and tables(tmp_path / "picked") == tables(tmp_path / "one")

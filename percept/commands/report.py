@@ -15,6 +15,8 @@ class Config:
     """results parquet files or folders"""
     out: Path = Path("report")
     """folder for the PNG figures and report.md"""
+    scenario: str | None = None
+    """the scenario to report where the results hold several (a report covers one)"""
 
     def __post_init__(self):
         if not self.results:
@@ -24,7 +26,7 @@ class Config:
 def run(config: Config) -> int:
     import polars as pl
 
-    from analysis.report import markdown_table, report_from_results
+    from analysis.report import markdown_table, one_scenario, report_from_results
     from analysis.results import provenance_table
 
     from .._io import check_output_folder
@@ -36,9 +38,18 @@ def run(config: Config) -> int:
                 if fh.read(4) != b"PAR1":
                     raise CommandError(f"{source}: not a parquet file (percept report reads the results of "
                                        f"`percept infer` or `percept experiment`)")
+    try:
+        one_scenario(config.results, config.scenario)  # before anything is written
+    except FileNotFoundError as e:
+        raise CommandError(str(e)) from None
+    except ValueError as e:
+        raise CommandError(f"{', '.join(map(str, config.results))}: {e}") from None
+    except (pl.exceptions.PolarsError, OSError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise CommandError(f"{', '.join(map(str, config.results))}: cannot read as results ({first})") from None
     check_output_folder(config.out, "--out")
     try:
-        path = report_from_results(config.results, config.out)
+        path = report_from_results(config.results, config.out, config.scenario)
     except FileNotFoundError as e:
         raise CommandError(str(e)) from None
     except (pl.exceptions.PolarsError, OSError) as e:
