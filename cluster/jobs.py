@@ -36,8 +36,10 @@ def shards_of(items: list, size: int) -> list[list]:
 
 
 def record_shard(pairs: list[tuple[int, int]], *, scenario: Scenario, agent: str, eta: float | None, seed: int,
-                 out: str, config: dict, created: str, flush_every_steps: int = 4, foxglove: bool = True) -> list[str]:
-    """Record the episodes ``pairs`` of agent ``agent``; returns the paths written. Files of this shard
+                 out: str, config: dict, created: str, flush_every_steps: int = 4, foxglove: bool = True,
+                 bank: str | None = None) -> list[str]:
+    """Record the episodes ``pairs`` of agent ``agent`` (``bank``: the model bank of agent drqn, None the shipped
+    one); returns the paths written. Files of this shard
     that a killed earlier attempt left are replaced (the driver refused existing files up front)."""
     from recorder import make_agent, record
 
@@ -45,7 +47,7 @@ def record_shard(pairs: list[tuple[int, int]], *, scenario: Scenario, agent: str
         import inference.learned  # noqa: F401  registers the drqn agent
     except ImportError:
         pass
-    a = make_agent(agent, scenario, eta)
+    a = make_agent(agent, scenario, eta, **({"bank": bank} if bank is not None else {}))
     paths = record(scenario, a, [], 0, seed, Path(out), config, flush_every_steps=flush_every_steps, overwrite=True,
                    foxglove=foxglove, pairs=[(int(t), int(e)) for t, e in pairs],
                    created=_dt.datetime.fromisoformat(created))
@@ -85,7 +87,7 @@ def record_sharded(executor, scenario: Scenario, agent: str, eta: float | None, 
                    seed: int, out: Path, config: dict, attempts_dir: Path | None = None, **options) -> list[Path]:
     """The episodes ``pairs`` in shards of :data:`SHARD_EPISODES` on ``executor``, all sharing one
     creation time (so the files are the bytes a local run with that time writes); ``out`` goes to the
-    workers resolved. ``options``: :func:`record_shard`'s ``flush_every_steps``, ``foxglove``."""
+    workers resolved. ``options``: :func:`record_shard`'s ``flush_every_steps``, ``foxglove``, ``bank``."""
     shards = shards_of(pairs, SHARD_EPISODES)
     done = executor.map(record_shard, shards, desc=f"record {scenario.name}/{agent}", weights=[len(s) for s in shards],
                         attempts_dir=attempts_dir, scenario=scenario, agent=agent, eta=eta, seed=seed,

@@ -344,3 +344,20 @@ def test_report_of_results_of_several_scenarios_picks_one(tmp_path, tiny_recordi
     assert main(["report", str(alone), "--out", str(tmp_path / "one")]) == 0
     tables = lambda folder: (folder / "report.md").read_text().split("\n## ")[3:]  # noqa: E731  past inputs, provenance
     assert len(tables(tmp_path / "one")) >= 4 and tables(tmp_path / "picked") == tables(tmp_path / "one")
+
+
+def test_record_drqn_agent_of_a_trained_bank(tmp_path, tiny, tiny_bank, capsys):
+    """`percept record --agent drqn --bank DIR` records a scenario that ships no bank with the DRQN of a bank
+    trained for it; --bank beside another agent is refused."""
+    scenario = tmp_path / "tiny.toml"
+    scenario.write_text(tiny.source)
+    out = tmp_path / "drqn"
+    assert main(["record", "--scenario", str(scenario), "--agent", "drqn", "--bank", str(tiny_bank), "--theta", "0,5",
+                 "--episodes", "2", "--out", str(out)]) == 0
+    eps = [read(p) for p in sorted(out.glob("*.mcap"))]
+    assert len(eps) == 4 and {ep.ground_truth.theta for ep in eps} == {0, 5}
+    assert all(ep.agent == "drqn" for ep in eps)
+    capsys.readouterr()
+    assert main(["record", "--scenario", str(scenario), "--agent", "planner", "--bank", str(tiny_bank),
+                 "--out", str(tmp_path / "p")]) == 2
+    assert "--bank serves --agent drqn only" in capsys.readouterr().err

@@ -15,7 +15,8 @@ class Config(ExecutorOptions):
     scenario: str = "rescue"
     """shipped scenario name or path to a scenario TOML file"""
     agent: str = "planner"
-    """simulated human: planner, random (or drqn once a model bank is installed)"""
+    """simulated human: planner, random, explorer, or drqn (the DRQN of --bank, or of the bank shipped for the
+    scenario)"""
     theta: str = "all"
     """configurations to record: 'all', an index, or a comma-separated list like 0,7,21"""
     episodes: int = 10
@@ -30,6 +31,9 @@ class Config(ExecutorOptions):
     """flush a chunk to disk every N steps: a killed recorder loses at most the last N steps"""
     overwrite: bool = False
     """replace existing recordings of the same name in --out (otherwise they are refused)"""
+    bank: str | None = None
+    """model bank folder (or fsspec URL) of agent drqn, from `percept train` (default: the one shipped for the
+    scenario)"""
     foxglove: bool = True
     """also write Foxglove scene channels (maze, observed and true positions, trail) for Foxglove's 3D panel"""
 
@@ -45,6 +49,8 @@ class Config(ExecutorOptions):
         if self.eta is not None and self.eta < 0:
             raise ValueError("--eta must be non-negative")
         check_number("--eta", self.eta, 0.0, 1e4)
+        if self.bank is not None and self.agent != "drqn":
+            raise ValueError(f"--bank serves --agent drqn only; agent {self.agent!r} does not read a bank")
 
 
 def run(config: Config) -> int:
@@ -65,7 +71,7 @@ def run(config: Config) -> int:
         pass
     try:
         thetas = parse_theta_list(config.theta, scenario)
-        agent = make_agent(config.agent, scenario, config.eta)
+        agent = make_agent(config.agent, scenario, config.eta, **_bank(config))
     except ValueError as e:
         raise CommandError(str(e)) from None
     try:
@@ -106,10 +112,15 @@ def _record_sharded(config: Config, scenario, thetas) -> tuple[list[Path], int]:
         with tempfile.TemporaryDirectory(prefix=".percept-attempts-", dir=config.out) as marks:
             paths = record_sharded(executor, scenario, config.agent, config.eta, pairs, seed=config.seed, out=config.out,
                                    config=recorded_config(config), attempts_dir=Path(marks),
-                                   flush_every_steps=config.flush_every_steps, foxglove=config.foxglove)
+                                   flush_every_steps=config.flush_every_steps, foxglove=config.foxglove,
+                                   **_bank(config))
     finally:
         executor.close()
     return paths, executor.retries
+
+
+def _bank(config: Config) -> dict:
+    return {} if config.bank is None else {"bank": config.bank}
 
 
 def recorded_config(config: Config) -> dict:
