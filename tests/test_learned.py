@@ -748,3 +748,24 @@ def test_online_step_equals_batched_replay(rescue, rescue_recordings, name, opti
             assert np.allclose(online._belief.log_evidence(), batched.log_evidence[k], rtol=1e-5, atol=0)
             assert np.allclose(online._belief.action_probs()[0], batched.theta_action_probs[k], rtol=0, atol=1e-4)
         assert online.k == ep.n_steps
+
+
+def test_train_command_refuses_to_replace_a_bank_or_a_run(tmp_path, capsys):
+    """`percept train` into a folder that holds a bank, or an unfinished run's checkpoint, is refused before any
+    training (a repeated command would lose it); --overwrite replaces, --resume continues, not both."""
+    from percept.cli import main
+
+    scenario_file = tmp_path / "tiny.toml"
+    scenario_file.write_text(TINY)
+    out = tmp_path / "bank"
+    out.mkdir()
+    (out / META_FILE).write_text("{}")
+    base = ["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick"]
+    assert main(base) == 2
+    assert "holds a model bank" in capsys.readouterr().err and (out / META_FILE).read_text() == "{}"
+    (out / META_FILE).unlink()
+    (out / "checkpoint.pt").write_bytes(b"x")
+    assert main(base) == 2
+    assert "--resume continues it" in capsys.readouterr().err and (out / "checkpoint.pt").read_bytes() == b"x"
+    assert main([*base, "--resume", "--overwrite"]) == 2
+    assert "choose one" in capsys.readouterr().err

@@ -47,6 +47,8 @@ class Config(ExecutorOptions):
     which records them"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
+    overwrite: bool = False
+    """replace a model bank or an interrupted run's checkpoint already in --out (otherwise refused)"""
     rrd: Path | None = None
     """also write the training curves (return, TD loss, predictor losses per θ) to this rerun .rrd file"""
     groups: int = 0
@@ -126,6 +128,10 @@ def run(config: Config) -> int:
                     preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
     except ValueError as e:
         raise CommandError(f"--set: {e}") from None
+    if config.resume and config.overwrite:
+        raise CommandError("--resume continues the run in --out and --overwrite replaces it: choose one")
+    for job in jobs:
+        _refuse_existing(job.out, config.resume or config.overwrite, CommandError)
     for job in jobs:
         print(f"training {describe_budget(job.scenario, job.config)}", flush=True)
     try:
@@ -145,6 +151,21 @@ def run(config: Config) -> int:
             print(f"wrote training curves to {write_curves_rrd(out, config.rrd)} (open with: rerun {config.rrd})")
         _summary(job, out, config.preset)
     return 0
+
+
+def _refuse_existing(out: Path, allowed: bool, error) -> None:
+    """Refuse to train into a folder that holds a bank or a run's checkpoint unless ``allowed`` (--resume or
+    --overwrite): a full bank is 15 minutes or more of training, lost to a repeated command."""
+    from inference.bank import META_FILE
+    from inference.training.pipeline import CHECKPOINT_FILE
+
+    if allowed:
+        return
+    if (out / META_FILE).is_file():
+        raise error(f"--out {out}: holds a model bank ({META_FILE}); pass --overwrite to replace it, or another --out")
+    if (out / CHECKPOINT_FILE).is_file():
+        raise error(f"--out {out}: holds the checkpoint of an unfinished run ({CHECKPOINT_FILE}); --resume continues "
+                    f"it, --overwrite starts anew")
 
 
 def _summary(job: Job, out: Path, preset: str) -> None:
