@@ -106,6 +106,9 @@ def test_return_ratio_where_the_planner_loses():
     greedy, planner = np.array([8.0, 10.0, -7.0, -1.0, -2.0]), np.array([10.0, 10.0, -2.0, -2.0, -2.0])
     assert np.allclose(return_ratio(greedy, planner), [0.8, 1.0, -1.5, 1.5, 1.0])
     assert (return_ratio(greedy, planner)[:2] == greedy[:2] / planner[:2]).all()
+    # a planner that earns about nothing: the ratio is measured against the floor, not against ~0
+    assert np.allclose(return_ratio(np.array([0.0013, -0.05]), np.array([-0.0, 0.0]), floor=0.1), [1.013, 0.5])
+    assert return_ratio(np.array([0.0013]), np.array([-0.0]))[0] > 1e5  # without a floor it explodes
 
 
 def test_shortfall_gets_more_training(tiny, tmp_path):

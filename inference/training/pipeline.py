@@ -582,13 +582,20 @@ def _shared_score(ratio: torch.Tensor, bar: float) -> tuple[int, float]:
     return int((ratio >= bar).sum()), float(ratio.clamp(max=1.0).mean())
 
 
-def return_ratio(greedy: np.ndarray, planner: np.ndarray) -> np.ndarray:
+def return_ratio(greedy: np.ndarray, planner: np.ndarray, floor: float = 1e-9) -> np.ndarray:
     """Greedy / planner return, 1 - (planner - greedy) / |planner|: g / p where the planner's return p is
-    positive, and where it is negative (a costly task, an exit walled off) still below 1 by the share of
-    |p| the greedy policy loses (g / p alone would call a greedy return of -7 against -2 a ratio of 3.5)."""
-    scale = np.abs(planner)
-    lost = 1.0 - (planner - greedy) / np.where(scale > 1e-9, scale, 1e-9)
-    return np.where(planner > 1e-9, greedy / np.where(planner > 1e-9, planner, 1.0), lost)
+    above ``floor``, and elsewhere (a costly task, an exit walled off) still below 1 by the share of
+    max(|p|, ``floor``) the greedy policy loses (g / p alone would call a greedy return of -7 against -2 a
+    ratio of 3.5). :func:`evaluate`'s floor is 1 % of the scenario's largest reward, so a planner that earns
+    about nothing does not turn a greedy return a hair above it into a ratio of a million."""
+    scale = np.maximum(np.abs(planner), floor)
+    lost = 1.0 - (planner - greedy) / scale
+    return np.where(planner > floor, greedy / np.where(planner > floor, planner, 1.0), lost)
+
+
+def return_floor(scenario: Scenario) -> float:
+    """The smallest planner return :func:`return_ratio` divides by: 1 % of the scenario's largest reward."""
+    return max(0.01 * max(abs(scenario.reward_injury), abs(scenario.reward_exit), abs(scenario.reward_step)), 1e-9)
 
 
 def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed: int, first: int = E.EVAL,
@@ -602,7 +609,7 @@ def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed:
                           first, seed, members=members)
     planner = run_episodes(scenario, PlannerAgent(scenario, eta), n_per_theta, first, seed, members=members)
     g, p = greedy.returns().mean(1, dtype=np.float64), planner.returns().mean(1, dtype=np.float64)
-    ratio = return_ratio(g, p).round(4)
+    ratio = return_ratio(g, p, return_floor(scenario)).round(4)
     per_theta = {"greedy_return": g, "planner_return": p, "greedy_return_ratio": ratio,
                  "greedy_terminated": greedy.terminated.mean(1)}
     return per_theta if per_theta_only else summarise(per_theta, members)
