@@ -238,10 +238,9 @@ def test_recordings_and_banks_read_from_fsspec_urls(tiny_recordings, tiny_bank, 
                 fs.pipe(f"/percept-test/bank/{f.name}", f.read_bytes())
         for method in ("exact", "learned"):
             local, remote = tmp_path / f"local-{method}.parquet", tmp_path / f"url-{method}.parquet"
-            assert main(["infer", *map(str, tiny_recordings), "--method", method, "--bank", str(tiny_bank),
-                         "--out", str(local)]) == 0
-            assert main(["infer", "memory://percept-test/runs", "--method", method, "--bank",
-                         "memory://percept-test/bank", "--out", str(remote)]) == 0
+            banks = (["--bank", str(tiny_bank)], ["--bank", "memory://percept-test/bank"]) if method == "learned" else ([], [])
+            assert main(["infer", *map(str, tiny_recordings), "--method", method, *banks[0], "--out", str(local)]) == 0
+            assert main(["infer", "memory://percept-test/runs", "--method", method, *banks[1], "--out", str(remote)]) == 0
             a, b = (pl.read_parquet(f).with_columns(pl.col(R.RECORDING).str.split("/").list.last())
                     .sort(R.RECORDING, R.STEP) for f in (local, remote))
             assert a.height == b.height > 0 and a[R.RECORDING].equals(b[R.RECORDING])
@@ -303,6 +302,10 @@ def test_a_recording_no_theta_explains_is_skipped_and_named(tmp_path, capsys):
     frame = pl.read_parquet(out)
     assert frame[R.RECORDING].unique().to_list() == [str(p) for p in (tmp_path / "planner").glob("*.mcap")]
     assert main(["infer", str(tmp_path / "random"), "--method", "exact-blind", "--out", str(tmp_path / "b.parquet")]) == 0
+    for flag in (["--eta", "3"], ["--behaviour", "uniform"], ["--bank", "x"]):  # flags exact-blind does not read
+        assert main(["infer", str(tmp_path / "random"), "--method", "exact-blind", *flag, "--out",
+                     str(tmp_path / "f.parquet")]) == 2
+        assert f"{flag[0]} plays no part in method 'exact-blind'" in capsys.readouterr().err
     capsys.readouterr()  # --strict keeps the old behaviour: the first such recording is an error
     assert main(["infer", str(tmp_path / "random"), "--strict", "--out", str(tmp_path / "s.parquet")]) == 2
     assert "is impossible under every configuration" in capsys.readouterr().err

@@ -64,6 +64,27 @@ class Config(ExecutorOptions):
         check_number("--eta", self.eta, 0.0, 1e4)
         if self.prior is not None:
             parse_prior(self.prior, None)
+        given = {"--eta": self.eta is not None, "--bank": self.bank is not None,
+                 "--likelihood": self.likelihood is not None, "--behaviour": self.behaviour != "boltzmann",
+                 "--use-actions": self.use_actions}
+        reads = METHOD_FLAGS.get(self.method)
+        if reads is not None:  # a method registered by a plugin reads what it reads
+            for flag in (f for f, on in given.items() if on and f not in reads):
+                raise ValueError(f"{flag} plays no part in method {self.method!r}, which reads "
+                                 f"{', '.join(sorted(reads)) or 'none of --eta, --bank, --likelihood, --behaviour, --use-actions'}"
+                                 f" (results would record a setting that was not used)")
+
+
+# the method flags each built-in method reads: η is the behaviour model's, so the behaviour-blind methods
+# (exact-blind, trajectory, trajectory-pi) and the supervised classifier have none; the exact filter has no bank
+METHOD_FLAGS = {
+    "exact": {"--eta", "--behaviour", "--use-actions"},
+    "exact-blind": {"--use-actions"},
+    "learned": {"--eta", "--bank", "--likelihood", "--behaviour", "--use-actions"},
+    "trajectory": {"--bank", "--likelihood", "--use-actions"},
+    "trajectory-pi": {"--bank", "--likelihood", "--use-actions"},
+    "supervised": {"--bank"},
+}
 
 
 def _filled(frame, traces):
