@@ -505,7 +505,7 @@ def _flag_cases(box: Sandbox, good: Path) -> list[tuple[list, tuple[str, ...]]]:
         (["infer", rec, "--out", o / "r.parquet", "--rrd", rec], ("--rrd", "one of the inputs")),
         (["infer", box.root / "nothing-here", "--out", o / "r.parquet"], ("nothing-here", "no such file")),
         (["view", rec, "--rrd", rec], ("--rrd", "one of the inputs")),
-        (["inspect", box.root / "missing.mcap"], ("missing.mcap", "cannot open")),
+        (["inspect", box.root / "missing.mcap"], ("missing.mcap", "no such file")),
         (["report", notes, "--out", o], (notes, "not a parquet file")),
         (["report", rec, "--out", o], (rec, "not a parquet file")),
         (["report", box.root / "none.parquet", "--out", o], ("none.parquet",)),

@@ -143,7 +143,7 @@ def test_not_mcap_and_missing_observation_are_clear_errors(tmp_path, rescue):
 
 
 def test_record_and_inspect_commands(tmp_path, capsys):
-    """`percept record` writes one file per episode; `percept inspect` summarises one."""
+    """`percept record` writes one file per episode; `percept inspect` summarises one, or a folder's."""
     out = tmp_path / "rec"
     assert main(["record", "--theta", "0,7", "--episodes", "2", "--seed", "3", "--out", str(out)]) == 0
     files = sorted(out.glob("*.mcap"))
@@ -153,6 +153,9 @@ def test_record_and_inspect_commands(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "rescue" in text and "planner" in text and "seed 3" in text and "true θ       7" in text
     assert "/observation" in text and "terminated" in text
+    assert main(["inspect", str(out)]) == 0  # a folder: every recording in it, in order
+    text = capsys.readouterr().out
+    assert [line for line in text.splitlines() if line.endswith(".mcap")] == [str(f) for f in files]
     assert main(["record", "--theta", "99", "--out", str(out)]) == 2
     assert "configurations 0..31" in capsys.readouterr().err
 

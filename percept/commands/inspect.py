@@ -10,7 +10,7 @@ HELP = "summarise a recording"
 @dataclass(frozen=True)
 class Config:
     file: list[str] = field(default_factory=list, metadata={"positional": True})
-    """recording(s) to describe: paths or fsspec URLs"""
+    """recording(s) to describe: files or folders (searched for *.mcap), paths or fsspec URLs"""
 
     def __post_init__(self):
         if not self.file:
@@ -54,9 +54,14 @@ def run(config: Config) -> int:
     """Describe each file; an unreadable file, or observations that ``infer`` would refuse (off the
     grid, inside a wall, a jump no move explains), are an error naming the file and the step (as ``infer`` reports them)."""
     from inference.engine import check_observations
-    from recorder import read
+    from recorder import find_recordings, read
 
-    for path in config.file:
+    from ..cli import CommandError
+
+    paths = find_recordings(config.file)
+    if not paths:
+        raise CommandError(f"no .mcap recordings in {', '.join(map(str, config.file))}")
+    for path in paths:
         episode = read(path)
         check_observations(episode)
         print(describe(episode))
