@@ -391,6 +391,8 @@ def test_bank_round_trip(tiny_bank, tiny, tmp_path):
     for a, b in zip(bank.predictor.state_dict().values(), again.predictor.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     assert bank.meta["thetas"] == again.meta["thetas"]
+    meta_mode = (tiny_bank / META_FILE).stat().st_mode & 0o777
+    assert (tiny_bank / WEIGHTS_FILE).stat().st_mode & 0o777 == meta_mode  # the umask's, not safetensors' 0600
 
 
 def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
