@@ -96,7 +96,13 @@ def run(config: Config) -> int:
 
     scenarios = [load_scenario(s) for s in config.scenario]
     if len({s.name for s in scenarios}) != len(scenarios):
-        raise CommandError(f"--scenario names one scenario twice: {', '.join(s.name for s in scenarios)}")
+        names = [s.name for s in scenarios]
+        twice = next(n for n in names if names.count(n) > 1)
+        files = [str(spec) for spec, s in zip(config.scenario, scenarios) if s.name == twice]
+        same = len({s.sha256 for s in scenarios if s.name == twice}) == 1
+        raise CommandError(f"--scenario {' '.join(files)}: " + (f"names scenario {twice!r} twice" if same else
+                           f"two scenarios share the name {twice!r}, under which each bank is written (--out/NAME/seedS): "
+                           f"give one of them another name"))
     check_output_folder(config.out, "--out")
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd")
