@@ -774,3 +774,21 @@ def test_train_command_refuses_to_replace_a_bank_or_a_run(tmp_path, capsys):
     assert "--resume continues it" in capsys.readouterr().err and (out / "checkpoint.pt").read_bytes() == b"x"
     assert main([*base, "--resume", "--overwrite"]) == 2
     assert "choose one" in capsys.readouterr().err
+
+
+def test_train_command_names_the_configurations_the_planner_cannot_finish(tmp_path, capsys):
+    """Where the start is walled in (θ 1 of this maze), the planner never reaches the exit either, so the ratio
+    of greedy to planner return says nothing there: `percept train` names those θ, and bank.json records every
+    θ's planner share of finished episodes."""
+    from percept.cli import main
+
+    scenario_file = tmp_path / "sealed.toml"
+    scenario_file.write_text('name = "sealed"\ngrid = """\n#####\n#S1H#\n#####\n"""\n[cells.1]\n'
+                             'options = ["empty", "wall"]\n[episode]\nhorizon = 8\n')
+    out = tmp_path / "bank"
+    assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick",
+                 "--set", "predictor.steps=5", "blind.steps=5"]) == 0
+    text = capsys.readouterr().out
+    assert "1 configuration(s) in which the planner itself never reached the exit" in text and "θ 1" in text
+    done = json.loads((out / META_FILE).read_text())["metrics"]["planner_terminated_per_theta"]
+    assert done[1] == 0 and done[0] > 0.5

@@ -611,7 +611,7 @@ def evaluate(scenario: Scenario, drqn: DRQN, eta: float, n_per_theta: int, seed:
     g, p = greedy.returns().mean(1, dtype=np.float64), planner.returns().mean(1, dtype=np.float64)
     ratio = return_ratio(g, p, return_floor(scenario)).round(4)
     per_theta = {"greedy_return": g, "planner_return": p, "greedy_return_ratio": ratio,
-                 "greedy_terminated": greedy.terminated.mean(1)}
+                 "greedy_terminated": greedy.terminated.mean(1), "planner_terminated": planner.terminated.mean(1)}
     return per_theta if per_theta_only else summarise(per_theta, members)
 
 
@@ -625,6 +625,8 @@ def summarise(per_theta: dict[str, np.ndarray], members: np.ndarray, min_return_
            "greedy_return_ratio_mean": float(ratio.mean()),
            "greedy_terminated": float(np.mean(per_theta["greedy_terminated"])),
            "greedy_terminated_per_theta": np.round(per_theta["greedy_terminated"], 4).tolist()}
+    if "planner_terminated" in per_theta:  # parts written before it lack it
+        out["planner_terminated_per_theta"] = np.round(per_theta["planner_terminated"], 4).tolist()
     if min_return_ratio is not None:
         out["short_thetas"] = [int(members[i]) for i in np.flatnonzero(ratio < min_return_ratio)]
     for name, v in per_theta.items():

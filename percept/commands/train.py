@@ -190,6 +190,11 @@ def _summary(job: Job, out: Path, preset: str) -> None:
           f"{demos}) to {out}/ "
           f"in {metrics['train_time_s']:.0f} s; greedy DRQN / planner return per θ: min "
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
+    stuck = [t for t, done in enumerate(metrics.get("planner_terminated_per_theta", [])) if done == 0]
+    if stuck:
+        print(f"{len(stuck)} configuration(s) in which the planner itself never reached the exit in the evaluation "
+              f"episodes (an exit walled off, or out of reach in the horizon), so their ratio compares two policies "
+              f"that cannot finish: " + ", ".join(f"θ {t}" for t in stuck[:20]) + (" …" if len(stuck) > 20 else ""))
     short = metrics["short_thetas"]
     if short:
         labels = [", ".join(f"{k}={v}" for k, v in scenario.theta_cells(t).items()) for t in short]
