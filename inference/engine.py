@@ -73,9 +73,9 @@ def log_normalise(logp: np.ndarray) -> np.ndarray:
 
 
 def entropy(p: np.ndarray) -> np.ndarray:
-    """Shannon entropy in nats over the last axis."""
+    """Shannon entropy in nats over the last axis (never negative: a certain posterior has 0.0, not -0.0)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        return -np.where(p > 0, p * np.log(p), 0.0).sum(axis=-1)
+        return -np.where(p > 0, p * np.log(p), 0.0).sum(axis=-1) + 0.0  # + 0.0: -0.0 becomes 0.0
 
 
 def observation_indices(episode: Episode, scenario: Scenario | None = None) -> np.ndarray:
@@ -434,7 +434,7 @@ def _entropy_row(p: np.ndarray) -> float:
     NaN, as there)."""
     logp = np.zeros_like(p)
     np.log(p, out=logp, where=p > 0)
-    return float(-np.where(p > 0, p * logp, 0.0).sum())
+    return float(-np.where(p > 0, p * logp, 0.0).sum()) + 0.0  # + 0.0: -0.0 becomes 0.0
 
 
 @dataclass(frozen=True)

@@ -57,8 +57,9 @@ def test_hand_computed_posterior():
     s = parse_scenario('name = "h"\ngrid = "S1H"\n[cells.1]\noptions = ["empty", "wall"]\n[observation]\np_correct = 0.9\n')
     post = OnlineFilter(ExactMethod(s)).update((0, 0)).posterior
     assert np.allclose(post, [0.9 / 1.9, 1 / 1.9])
-    post = OnlineFilter(ExactMethod(s)).update((0, 1)).posterior
-    assert np.allclose(post, [1.0, 0.0])
+    step = OnlineFilter(ExactMethod(s)).update((0, 1))
+    assert np.allclose(step.posterior, [1.0, 0.0])
+    assert step.entropy == 0.0 and not np.signbit(step.entropy)  # certain: 0.0, not -0.0 in the results
 
 
 def test_invariants_and_batch_equals_loop(rescue, rescue_recordings):
