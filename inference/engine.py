@@ -18,6 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from recorder import Episode, RecordingError, Scenario
+from recorder.scenario import check_has_cells
 from recorder import topics
 
 
@@ -55,6 +56,7 @@ class Cells:
 
     @classmethod
     def of(cls, scenario: Scenario) -> Cells:
+        check_has_cells(scenario)
         columns, blocks = [], []
         digits = scenario.digits_table
         for j, (label, options) in enumerate(scenario.cells):

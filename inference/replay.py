@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from recorder import RecordingError, read
-from recorder.scenario import MODEL_BYTES_LIMIT
+from recorder.scenario import MODEL_BYTES_LIMIT, check_has_cells
 
 from .engine import check_observations, run_batch
 from .methods import make_method, method_provenance
@@ -126,6 +126,7 @@ class _Replayer:
         if key not in self._methods:
             scenario = eps[0].scenario
             try:
+                check_has_cells(scenario)
                 m = make_method(self.method, scenario, eta=key[1], **self.options)
                 weights = parse_prior(self.prior, scenario.n_theta)
             except ValueError as e:

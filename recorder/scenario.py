@@ -62,6 +62,17 @@ class ScenarioWarning(UserWarning):
     """A scenario is valid but some of its episodes cannot end as intended (an unreachable injury)."""
 
 
+NO_CELLS = ("has no uncertain cell (a digit 1-9 with a [cells.N] table): with one configuration there is nothing "
+            "to infer or train")
+
+
+def check_has_cells(scenario: "Scenario") -> None:
+    """A :class:`ScenarioError` naming the scenario's file where it has no uncertain cell: such a maze (one
+    configuration) simulates and records, but the posterior over configurations and the bank need two or more."""
+    if not scenario.cells:
+        raise ScenarioError(f"{scenario.origin}: grid: {NO_CELLS}")
+
+
 @dataclass(frozen=True)
 class Scenario:
     """A parsed, validated scenario.
@@ -250,9 +261,6 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
     if len(starts) > 1:
         raise fail("grid", f"has {len(starts)} start cells 'S'; exactly one is needed")
 
-    if not digits_seen:
-        raise fail("grid", "has no uncertain cell (a digit 1-9 with a [cells.N] table): with one configuration "
-                           "there is nothing to infer")
     cells_doc = doc.get("cells", {})
     if not isinstance(cells_doc, dict):
         raise fail("cells", "must be a table of [cells.N] tables")

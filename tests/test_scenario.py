@@ -62,7 +62,6 @@ def test_defaults_fill_missing_tables():
     (lambda t: t.replace('["empty", "wall"]', '["empty"]'), "cells.1.options: needs two or more options"),
     (lambda t: t.replace('["empty", "wall"]', '["empty", "lava"]'), "cells.1.options: unknown option 'lava'"),
     (lambda t: t.replace('["empty", "wall"]', '"empty,wall"'), "cells.1.options: must be a list of option names"),
-    (lambda t: t.replace("#S1H#", "#S.H#").split("[cells")[0], "grid: has no uncertain cell"),
     (lambda t: t + "[dynamics]\np_intended = 1.5\n", "dynamics.p_intended: must lie in [0, 1]"),
     (lambda t: t + "[observation]\np_correct = -0.1\n", "observation.p_correct: must lie in [0, 1]"),
     (lambda t: t + "[episode]\nhorizon = 0\n", "episode.horizon: must be an integer of at least 1"),
@@ -158,3 +157,25 @@ def test_benchmark_scenarios_parse_as_described(path):
 
 def test_benchmark_scenarios_are_all_listed():
     assert {p.stem for p in BENCHMARK_SCENARIOS} == set(SIZES)
+
+
+def test_a_maze_without_uncertain_cells_simulates_but_is_refused_for_inference(tmp_path, capsys):
+    """A grid with no uncertain cell has one configuration: it simulates and records (the simulator's own
+    tests use such mazes), while infer, demo and train refuse it naming the file, before they write anything."""
+    from inference import ExactMethod, OnlineFilter
+    from percept.cli import main
+
+    path = tmp_path / "plain.toml"
+    path.write_text('name = "plain"\ngrid = "S.H"\n')
+    assert load_scenario(path).n_theta == 1
+    assert main(["record", "--scenario", str(path), "--episodes", "1", "--out", str(tmp_path / "rec")]) == 0
+    capsys.readouterr()
+    for argv in (["infer", str(tmp_path / "rec"), "--out", str(tmp_path / "r.parquet")],
+                 ["demo", "--scenario", str(path), "--out", str(tmp_path / "demo")],
+                 ["train", "--scenario", str(path), "--out", str(tmp_path / "bank")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "has no uncertain cell" in err and "plain" in err, argv
+    assert not any((tmp_path / name).exists() for name in ("r.parquet", "demo", "bank"))
+    with pytest.raises(ScenarioError, match="has no uncertain cell"):
+        OnlineFilter(ExactMethod(load_scenario(path))).update((0, 0))

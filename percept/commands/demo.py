@@ -37,11 +37,13 @@ def run(config: Config) -> int:
     from analysis import results as R
     from analysis.report import report_from_results
     from recorder import load_scenario
+    from recorder.scenario import check_has_cells
     from . import infer as infer_cmd
     from . import record as record_cmd
 
     from .._io import check_output_folder
 
+    check_has_cells(load_scenario(config.scenario))  # before anything is recorded
     check_output_folder(config.out, "--out")
     t0 = time.perf_counter()
     rec_dir = config.out / "recordings"

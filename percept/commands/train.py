@@ -89,12 +89,15 @@ def run(config: Config) -> int:
     from inference.training import demonstrations, networks, preset
     from inference.training.config import describe_budget, parse_overrides
     from recorder import load_scenario
+    from recorder.scenario import check_has_cells
 
     from ..cli import CommandError
 
     from .._io import check_output_file, check_output_folder
 
     scenarios = [load_scenario(s) for s in config.scenario]
+    for s in scenarios:
+        check_has_cells(s)
     if len({s.name for s in scenarios}) != len(scenarios):
         names = [s.name for s in scenarios]
         twice = next(n for n in names if names.count(n) > 1)
