@@ -63,34 +63,47 @@ def write_report(out: Path, title: str, sections: list[tuple[str, str]], figures
     return path
 
 
+def _file_scan(f: Path) -> pl.LazyFrame:
+    """One results file, with the partition columns of its path (``.../human_eta=5.0/part.parquet``), as
+    :func:`analysis.results.scan_results` reads a partitioned folder."""
+    return pl.scan_parquet(f, hive_partitioning=True)
+
+
 def scenarios_of(sources) -> dict[str, list[Path]]:
     """{scenario name: the results files of ``sources`` that hold rows of it}, read from each file's
-    scenario column alone."""
+    scenario column (or partition) alone."""
     found: dict[str, list[Path]] = {}
     for f in R.results_files(sources):
-        for name in pl.scan_parquet(f).select(R.SCENARIO).unique().collect()[R.SCENARIO].to_list():
+        scan = _file_scan(f)
+        if R.SCENARIO not in scan.collect_schema().names():
+            continue
+        for name in scan.select(R.SCENARIO).unique().collect()[R.SCENARIO].drop_nulls().to_list():
             found.setdefault(name, []).append(f)
     return found
 
 
 def one_scenario(sources, scenario: str | None = None) -> pl.LazyFrame:
     """The results of ``sources`` as one lazy frame of a single scenario: ``scenario``'s rows, or, where it is
-    None, those of the only scenario there is. A ValueError names the scenarios and their files where there
-    are several and none is chosen (their posteriors have different widths, and pooled statistics would mix
-    mazes) or where the chosen one is absent."""
+    None, those of the only scenario there is (:func:`analysis.results.scan_results`, as before). A
+    ValueError names the scenarios and their files where there are several and none is chosen (their
+    posteriors have different widths, and pooled statistics would mix mazes) or where the chosen one is
+    absent."""
+    lf = R.scan_results(sources)  # a missing path is a FileNotFoundError here
+    names = (lf.select(R.SCENARIO).unique().collect()[R.SCENARIO].drop_nulls().to_list()
+             if R.SCENARIO in lf.collect_schema().names() else [])
+    if scenario is not None and scenario not in names:
+        raise ValueError(f"--scenario {scenario}: not in the results (they hold {', '.join(sorted(names)) or 'no scenario column'})")
+    if len(names) <= 1:
+        return lf
     found = scenarios_of(sources)
-    if scenario is None and len(found) > 1:
+    if scenario is None:
         listed = "; ".join(f"{name} ({', '.join(map(str, files[:2]))}{', …' if len(files) > 2 else ''})"
-                           for name, files in found.items())
-        raise ValueError(f"the results hold {len(found)} scenarios: {listed}. A report covers one: pass "
+                           for name, files in sorted(found.items()))
+        raise ValueError(f"the results hold {len(names)} scenarios: {listed}. A report covers one: pass "
                          f"--scenario NAME, or the files of one scenario")
-    if scenario is not None and scenario not in found:
-        raise ValueError(f"--scenario {scenario}: not in the results (they hold {', '.join(found) or 'no rows'})")
-    if scenario is None or len(found) == 1:
-        return R.scan_results(sources)
     parts = []
-    for f in found[scenario]:
-        part = pl.scan_parquet(f).filter(pl.col(R.SCENARIO) == scenario)
+    for f in found[scenario]:  # file by file: the other scenarios' posteriors have other widths
+        part = _file_scan(f).filter(pl.col(R.SCENARIO) == scenario)
         if isinstance(part.collect_schema()[R.POSTERIOR], pl.List):  # a file of several scenarios
             width = part.select(pl.col(R.POSTERIOR).first().list.len()).collect().item()
             part = part.with_columns(pl.col(R.POSTERIOR).list.to_array(width))

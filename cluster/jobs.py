@@ -73,7 +73,11 @@ def infer_block(block: tuple[int, list[str]], *, method: str, eta: float | None,
                               "part": None, "frame": None}
     if not episodes:
         return result
-    frame, traces = infer_episodes(episodes, method, eta, use_actions, prior, quiet=True, **options)
+    frame, traces = infer_episodes(episodes, method, eta, use_actions, prior, quiet=True,
+                                   on_skip=None if strict else lambda p, message: skipped.append((str(p), message)),
+                                   **options)
+    if frame is None:  # every recording of the block skipped
+        return result
     last = frame.sort(STEP).group_by(RECORDING).agg(pl.col(P_TRUE).last())[P_TRUE].drop_nulls().to_list()
     result |= {"rows": frame.height, "recordings": len(traces), "last_p_true": last}
     if out_dir is None:

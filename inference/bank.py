@@ -84,15 +84,16 @@ def build_models(architecture: dict[str, int], seed: int = 0,
             Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members, stream=2))
 
 
-def _umask() -> int:
-    """This process's umask, read without setting it (os.umask would change it for every thread meanwhile)."""
+def _umask() -> int | None:
+    """This process's umask, read without setting it (os.umask would change it for every thread meanwhile);
+    None where the system does not show it (no /proc)."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
             if line.startswith("Umask:"):
                 return int(line.split()[1], 8)
-    except OSError:
+    except (OSError, ValueError, IndexError):
         pass
-    return 0o022
+    return None
 
 
 def file_sha256(path: Path) -> str:
@@ -110,7 +111,9 @@ def write_model_files(folder: Path, weights_name: str, meta_name: str, tensors: 
     folder.mkdir(parents=True, exist_ok=True)
     weights, part = folder / weights_name, folder / (weights_name + ".tmp")
     save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(part), metadata=weights_metadata)
-    os.chmod(part, 0o666 & ~_umask())  # safetensors creates its file 0600; the bank's other files follow the umask
+    mask = _umask()
+    if mask is not None:  # safetensors creates its file 0600; the bank's other files follow the umask
+        os.chmod(part, 0o666 & ~mask)
     meta = {**meta, "version": __version__, "weights_sha256": file_sha256(part)}
     part.replace(weights)  # a crash before the metadata's rename leaves a sha mismatch, caught on load
     tmp = folder / (meta_name + ".tmp")

@@ -17,7 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from recorder import Episode, RecordingError, Scenario
+from recorder import Episode, ImpossibleRecording, RecordingError, Scenario
 from recorder.scenario import check_has_cells
 from recorder import topics
 
@@ -344,8 +344,8 @@ def _check_possible(cum: np.ndarray, lengths: np.ndarray, eps, method: Method | 
                     f"(exact-blind, whose person acts uniformly, or a smaller --eta reads it)")
         if log_prior is not None and np.isneginf(log_prior).any():
             why += f"; the prior gives {int(np.isneginf(log_prior).sum())} of the {len(log_prior)} configurations no weight"
-        raise RecordingError(f"{ep.path}: step {k}: observation ({r}, {c}) is impossible under every configuration "
-                             f"of {ep.scenario.name!r} given the steps before it{why}")
+        raise ImpossibleRecording(f"{ep.path}: step {k}: observation ({r}, {c}) is impossible under every "
+                                  f"configuration of {ep.scenario.name!r} given the steps before it{why}")
 
 
 def _log_evidence_and_posterior(cum: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -177,7 +177,7 @@ class LearnedMethod:
             raise ValueError(f"predictor {predictor!r}: choose one of {', '.join(PREDICTORS)}")
         if behaviour not in BEHAVIOURS:
             raise ValueError(f"--behaviour {behaviour!r}: choose one of {', '.join(BEHAVIOURS)}")
-        self.name = _NAMES[predictor, behaviour]
+        self.name, self.behaviour = _NAMES[predictor, behaviour], behaviour
         self.scenario, self.bank = scenario, bank
         self.eta = bank.eta if eta is None else float(eta)
         self.likelihood = bank.likelihood if likelihood is None else likelihood

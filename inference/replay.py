@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from recorder import RecordingError, read
+from recorder import ImpossibleRecording, RecordingError, read
 from recorder.scenario import MODEL_BYTES_LIMIT, check_has_cells
 
 from .engine import check_observations, run_batch
@@ -146,11 +146,14 @@ class _Replayer:
 
 
 def infer_episodes(episodes, method: str, eta: float | None = None, use_actions: bool = False,
-                   prior: str | None = None, batch_size: int = 512, quiet: bool = False, **method_options):
+                   prior: str | None = None, batch_size: int = 512, quiet: bool = False, on_skip=None,
+                   **method_options):
     """Replay read episodes through ``method``, grouped by scenario and η (``eta`` overrides each
     recording's own). Methods see the episodes without ground truth; the traces come back with the
-    full episodes, for scoring. Returns (results frame, traces). Everything stays in memory: for many
-    recordings use :func:`iter_replay`."""
+    full episodes, for scoring. Returns (results frame, traces); the frame is None where no recording is
+    left. With ``on_skip``, a recording that no configuration explains goes to ``on_skip(path, message)``
+    and is left out (see :func:`iter_replay`); without, it is an :class:`~recorder.ImpossibleRecording`.
+    Everything stays in memory: for many recordings use :func:`iter_replay`."""
     import polars as pl
     from tqdm import tqdm
 
@@ -161,10 +164,15 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
     with tqdm(total=sum(ep.n_steps + 1 for ep in episodes), desc=f"infer {method}", unit="step",
               disable=quiet) as bar:
         for key, eps in groups.items():
-            f, t = replayer.replay(key, eps, batch_size, lambda chunk: bar.update(sum(ep.n_steps + 1 for ep in chunk)))
+            if on_skip is None:
+                f, t = replayer.replay(key, eps, batch_size,
+                                       lambda chunk: bar.update(sum(ep.n_steps + 1 for ep in chunk)))
+            else:
+                f, t = _replay_or_skip(replayer, key, eps, batch_size, False, on_skip)
+                bar.update(sum(ep.n_steps + 1 for ep in eps))
             frames.extend(f)
             traces.extend(t)
-    return pl.concat(frames, how="diagonal_relaxed"), traces
+    return (pl.concat(frames, how="diagonal_relaxed") if frames else None), traces
 
 
 def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int, strict: bool, on_skip):
@@ -173,14 +181,14 @@ def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int,
     ``on_skip(path, message)`` and left out, so one recording does not cost the others their results."""
     try:
         return replayer.replay(key, eps, block_size)
-    except RecordingError:
+    except ImpossibleRecording:
         if strict:
             raise
     frames, traces = [], []
     for ep in eps:
         try:
             f, t = replayer.replay(key, [ep], block_size)
-        except RecordingError as e:
+        except ImpossibleRecording as e:
             if on_skip is not None:
                 on_skip(ep.path, f"skipped {e}")
             continue

@@ -41,6 +41,11 @@ class RecordingError(ValueError):
     """A file is not a readable percept recording; the message names the file and the field."""
 
 
+class ImpossibleRecording(RecordingError):
+    """A readable recording that no configuration explains under a method (every θ rules some step out):
+    ``infer`` leaves it out with a warning, where other recording errors stop the batch."""
+
+
 class RecordingWriter:
     """Writes one episode to ``path``.
 

@@ -303,6 +303,10 @@ def test_a_recording_no_theta_explains_is_skipped_and_named(tmp_path, capsys):
     frame = pl.read_parquet(out)
     assert frame[R.RECORDING].unique().to_list() == [str(p) for p in (tmp_path / "planner").glob("*.mcap")]
     assert main(["infer", str(tmp_path / "random"), "--method", "exact-blind", "--out", str(tmp_path / "b.parquet")]) == 0
+    out_u = str(tmp_path / "u.parquet")  # flags exact reads, and --eta where the behaviour model is uniform
+    assert main(["infer", str(tmp_path / "planner"), "--behaviour", "uniform", "--use-actions", "--out", out_u]) == 0
+    assert main(["infer", str(tmp_path / "planner"), "--behaviour", "uniform", "--eta", "2", "--out", out_u]) == 2
+    assert "--eta plays no part in method 'exact'" in capsys.readouterr().err
     for flag in (["--eta", "3"], ["--behaviour", "uniform"], ["--bank", "x"]):  # flags exact-blind does not read
         assert main(["infer", str(tmp_path / "random"), "--method", "exact-blind", *flag, "--out",
                      str(tmp_path / "f.parquet")]) == 2
@@ -310,6 +314,18 @@ def test_a_recording_no_theta_explains_is_skipped_and_named(tmp_path, capsys):
     capsys.readouterr()  # --strict keeps the old behaviour: the first such recording is an error
     assert main(["infer", str(tmp_path / "random"), "--strict", "--out", str(tmp_path / "s.parquet")]) == 2
     assert "is impossible under every configuration" in capsys.readouterr().err
+
+
+def test_use_actions_on_a_batch_partly_without_actions_stays_an_error(rescue_recordings):
+    """The skip of recordings no θ explains does not swallow other recording errors: --use-actions on a batch
+    in which one recording has no actions is still refused, with or without a place to report skips."""
+    from inference.replay import infer_episodes
+
+    eps = [read(p) for p in rescue_recordings[:3]]
+    eps[1] = replace(eps[1], actions=None)
+    for on_skip in (None, lambda path, message: None):
+        with pytest.raises(RecordingError, match="--use-actions, but this recording has no"):
+            infer_episodes(eps, "exact", use_actions=True, quiet=True, on_skip=on_skip)
 
 
 def test_prior_that_overflows_or_gives_no_weight_is_named(rescue, rescue_recordings):
@@ -348,6 +364,11 @@ def test_report_of_results_of_several_scenarios_picks_one(tmp_path, tiny_recordi
     assert main(["report", str(alone), "--out", str(tmp_path / "one")]) == 0
     tables = lambda folder: (folder / "report.md").read_text().split("\n## ")[3:]  # noqa: E731  past inputs, provenance
     assert len(tables(tmp_path / "one")) >= 4 and tables(tmp_path / "picked") == tables(tmp_path / "one")
+    # a folder partitioned by scenario, whose files do not hold the column, reads as before
+    part = tmp_path / "parted" / "scenario=tiny" / "part-0.parquet"
+    R.write_results(pl.read_parquet(alone).drop(R.SCENARIO), part)
+    assert main(["report", str(tmp_path / "parted"), "--out", str(tmp_path / "hive")]) == 0
+    assert tables(tmp_path / "hive") == tables(tmp_path / "one")
 
 
 def test_record_drqn_agent_of_a_trained_bank(tmp_path, tiny, tiny_bank, capsys):

@@ -772,6 +772,10 @@ def test_train_command_refuses_to_replace_a_bank_or_a_run(tmp_path, capsys):
     (out / "checkpoint.pt").write_bytes(b"x")
     assert main(base) == 2
     assert "--resume continues it" in capsys.readouterr().err and (out / "checkpoint.pt").read_bytes() == b"x"
+    (out / "checkpoint.pt").unlink()
+    (out / "groups").mkdir()  # a run in θ groups keeps its parts there
+    assert main(base) == 2
+    assert "holds the θ groups of an unfinished run" in capsys.readouterr().err
     assert main([*base, "--resume", "--overwrite"]) == 2
     assert "choose one" in capsys.readouterr().err
 

@@ -56,7 +56,8 @@ def run(config: Config) -> int:
     frame = pl.read_parquet(infer_cfg.out)
     horizon = load_scenario(config.scenario).horizon
     # the paper's steps (its maze's horizon is 100), those of a shorter horizon cut at it
-    steps = tuple(k for k in M.HEADLINE_STEPS if k < horizon) + (min(horizon, max(M.HEADLINE_STEPS)),)
+    cut = min(horizon, max(M.HEADLINE_STEPS))
+    steps = (*[k for k in M.HEADLINE_STEPS if k < cut], cut)
     last = steps[-1]
     head = M.headline(frame, steps).row(0, named=True)
     span = M.at_steps(frame, range(1, last + 1)).select(pl.col(R.P_TRUE).drop_nulls().mean()).collect().item()

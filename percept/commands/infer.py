@@ -68,6 +68,8 @@ class Config(ExecutorOptions):
                  "--likelihood": self.likelihood is not None, "--behaviour": self.behaviour != "boltzmann",
                  "--use-actions": self.use_actions}
         reads = METHOD_FLAGS.get(self.method)
+        if reads is not None and self.behaviour == "uniform":  # η is the Boltzmann behaviour model's alone
+            reads = reads - {"--eta"}
         if reads is not None:  # a method registered by a plugin reads what it reads
             for flag in (f for f, on in given.items() if on and f not in reads):
                 raise ValueError(f"{flag} plays no part in method {self.method!r}, which reads "

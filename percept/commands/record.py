@@ -113,14 +113,19 @@ def _record_sharded(config: Config, scenario, thetas) -> tuple[list[Path], int]:
             paths = record_sharded(executor, scenario, config.agent, config.eta, pairs, seed=config.seed, out=config.out,
                                    config=recorded_config(config), attempts_dir=Path(marks),
                                    flush_every_steps=config.flush_every_steps, foxglove=config.foxglove,
-                                   **_bank(config))
+                                   **_bank(config, resolve=True))
     finally:
         executor.close()
     return paths, executor.retries
 
 
-def _bank(config: Config) -> dict:
-    return {} if config.bank is None else {"bank": config.bank}
+def _bank(config: Config, resolve: bool = False) -> dict:
+    """make_agent's ``bank`` option (``resolve``: as an absolute path or URL, for workers elsewhere)."""
+    if config.bank is None:
+        return {}
+    from recorder.storage import absolute
+
+    return {"bank": absolute(config.bank) if resolve else config.bank}
 
 
 def recorded_config(config: Config) -> dict:

@@ -166,15 +166,17 @@ def _refuse_existing(out: Path, allowed: bool, error) -> None:
     """Refuse to train into a folder that holds a bank or a run's checkpoint unless ``allowed`` (--resume or
     --overwrite): a full bank is 15 minutes or more of training, lost to a repeated command."""
     from inference.bank import META_FILE
+    from inference.training.groups import GROUPS_DIR
     from inference.training.pipeline import CHECKPOINT_FILE
 
     if allowed:
         return
     if (out / META_FILE).is_file():
         raise error(f"--out {out}: holds a model bank ({META_FILE}); pass --overwrite to replace it, or another --out")
-    if (out / CHECKPOINT_FILE).is_file():
-        raise error(f"--out {out}: holds the checkpoint of an unfinished run ({CHECKPOINT_FILE}); --resume continues "
-                    f"it, --overwrite starts anew")
+    for name, what in ((CHECKPOINT_FILE, "the checkpoint"), (GROUPS_DIR, "the θ groups")):
+        if (out / name).exists():
+            raise error(f"--out {out}: holds {what} of an unfinished run ({name}); --resume continues it, "
+                        f"--overwrite starts anew")
 
 
 def _summary(job: Job, out: Path, preset: str) -> None:
