@@ -21,6 +21,7 @@ generator.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -124,7 +125,8 @@ def as_scenario(scenario: str | Path | Scenario) -> Scenario:
     if isinstance(scenario, Scenario):
         return scenario
     if isinstance(scenario, str) and "\n" in scenario:
-        return parse_scenario(scenario, origin="<env kwargs>")
+        name = re.search(r'^name\s*=\s*"([^"]*)"', scenario, re.MULTILINE)  # for the messages only
+        return parse_scenario(scenario, origin=f"<env kwargs: scenario {name.group(1)!r}>" if name else "<env kwargs>")
     return load_scenario(scenario)
 
 
