@@ -387,6 +387,9 @@ class OnlineFilter:
         wanted. Returns the posterior after z_0..z_k; an impossible observation is a ValueError that
         leaves the posterior as it was."""
         z = np.array([self._index(observation)])
+        if action is not None and (isinstance(action, bool) or not isinstance(action, int | np.integer)
+                                   or not 0 <= action < 4):
+            raise ValueError(f"action at step {self.k + 1}: {action!r} is not one of 0..3 (up, down, left, right)")
         a = None if action is None else np.array([int(action)])
         belief = self._advance(self.method, self._belief, z, a)
         if not belief.possible()[0]:  # in float64 from the start where the method has it (see run_batch)
@@ -409,10 +412,16 @@ class OnlineFilter:
 
     def finish(self, terminated: bool) -> StepPosterior:
         """Condition on how the episode ended (terminal state or horizon)."""
+        self._started("finish")
         self._belief = self._belief.end(np.array([terminated]))
         return self.posterior()
 
+    def _started(self, what: str) -> None:
+        if self._belief is None:
+            raise ValueError(f"OnlineFilter.{what}() before the first update(): there is no observation yet")
+
     def posterior(self) -> StepPosterior:
+        self._started("posterior")
         post = np.exp(_log_normalise_row(self._belief.cum[0]))
         theta_act = self._belief.action_probs()[0]
         return StepPosterior(self.k, post, post @ self.cells.onehot, int(post.argmax()), _entropy_row(post),

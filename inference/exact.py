@@ -26,6 +26,7 @@ the observations under θ's dynamics and sensing alone, the ideal behaviour-blin
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,10 +60,14 @@ class ExactMethod:
                  dtype: type = np.float32):
         if behaviour not in BEHAVIOURS:
             raise ValueError(f"--behaviour {behaviour!r}: choose one of {', '.join(BEHAVIOURS)}")
+        if not isinstance(scenario, Scenario):
+            raise TypeError(f"ExactMethod needs a Scenario (recorder.load_scenario), got {type(scenario).__name__}")
         self.scenario = scenario
         self.behaviour = behaviour
         self.name = "exact" if behaviour == "boltzmann" else "exact-blind"
         self.eta = scenario.eta if eta is None else float(eta)
+        if not (math.isfinite(self.eta) and self.eta >= 0):
+            raise ValueError(f"eta must be a finite, non-negative number, got {eta!r}")
         self.dtype = dt = np.dtype(dtype)
         self._precise: ExactMethod | None = None
         world = scenario.world

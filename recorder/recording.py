@@ -548,7 +548,8 @@ def _table(path: Path, topic: str, msgs: list[dict], keys: tuple[str, ...]) -> n
 
 def find_recordings(paths: list[str | Path]) -> list[Path | str]:
     """Expand files and folders (paths, or fsspec URLs: :mod:`recorder.storage`) into a sorted list of
-    ``.mcap`` files; a missing path is an error."""
+    ``.mcap`` files, each once (a file named twice, or inside a folder also given, would count twice in the
+    statistics); a missing path is an error."""
     found: list[Path | str] = []
     for p in map(location, paths):
         if is_url(p):
@@ -567,4 +568,11 @@ def find_recordings(paths: list[str | Path]) -> list[Path | str]:
             found.append(p)
         else:
             raise RecordingError(f"{p}: no such file or folder")
-    return found
+    seen: set[str] = set()
+    unique = []
+    for f in found:
+        key = f if isinstance(f, str) else str(f.resolve())
+        if key not in seen:
+            seen.add(key)
+            unique.append(f)
+    return unique

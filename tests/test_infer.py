@@ -386,3 +386,34 @@ def test_record_drqn_agent_of_a_trained_bank(tmp_path, tiny, tiny_bank, capsys):
     assert main(["record", "--scenario", str(scenario), "--agent", "planner", "--bank", str(tiny_bank),
                  "--out", str(tmp_path / "p")]) == 2
     assert "--bank serves --agent drqn only" in capsys.readouterr().err
+
+
+def test_online_filter_and_exact_method_refuse_bad_arguments(rescue):
+    """Bad arguments to the Python API are errors that say what is wrong, not a wrong posterior: an action
+    outside 0..3 (it would have read another cell's table), finish() or posterior() before any observation,
+    a scenario name where a Scenario is needed, a non-finite or negative η."""
+    f = OnlineFilter(ExactMethod(rescue))
+    for call in (lambda: f.finish(True), f.posterior):
+        with pytest.raises(ValueError, match="before the first update"):
+            call()
+    start = tuple(int(v) for v in rescue.world.cells_rc[rescue.world.start])
+    f.update(start)
+    before = f.posterior().posterior
+    for bad in (4, -1, 1.5, True, 9):
+        with pytest.raises(ValueError, match="not one of 0..3"):
+            f.update(start, action=bad)
+    assert np.array_equal(f.posterior().posterior, before)  # refused updates leave it as it was
+    with pytest.raises(TypeError, match="needs a Scenario"):
+        ExactMethod("rescue")
+    for eta in (float("nan"), float("inf"), -10.0):
+        with pytest.raises(ValueError, match="finite, non-negative"):
+            ExactMethod(rescue, eta=eta)
+
+
+def test_a_recording_named_twice_counts_once(tmp_path, rescue_recordings):
+    """A file given twice, or inside a folder also given, is inferred once (it counted twice in every mean)."""
+    from recorder import find_recordings
+
+    folder = rescue_recordings[0].parent
+    found = find_recordings([folder, rescue_recordings[0], f"{folder}/./"])
+    assert len(found) == len(set(map(str, found))) == len(list(folder.glob("*.mcap")))
