@@ -88,3 +88,12 @@ def test_report_command_rebuilds_figures_from_results(quick_experiment, tmp_path
     assert main(["report", str(tmp_path / "missing"), "--out", str(out)]) == 2
     # the whole experiment folder (figures, report.md, recordings and .rrd beside the parquet files)
     assert main(["report", str(quick_experiment), "--out", str(tmp_path / "folder")]) == 0
+
+
+@pytest.mark.parametrize("methods, why", [("exact,exact", "'exact' twice"), (",", "name at least one"),
+                                          ("exact,bogus", "unknown method 'bogus'")])
+def test_experiment_refuses_bad_methods_before_recording(tmp_path, capsys, methods, why):
+    """A bad --methods list is refused before Fig. 1 records anything (it failed after the figures had run)."""
+    out = tmp_path / "exp"
+    assert main(["experiment", "paper", "--quick", "--methods", methods, "--out", str(out)]) == 2
+    assert why in capsys.readouterr().err and not out.exists()

@@ -39,6 +39,14 @@ class Config(ExecutorOptions):
             raise ValueError("--agent must be planner or drqn")
         if self.episodes is not None and not 1 <= self.episodes <= 100_000:
             raise ValueError(f"--episodes must be 1..100000 per configuration, got {self.episodes}")
+        methods = [m.strip() for m in self.methods.split(",") if m.strip()]
+        if not methods:
+            raise ValueError(f"--methods: name at least one of {', '.join(ALL_METHODS)}")
+        unknown = [m for m in methods if m not in ALL_METHODS]
+        if unknown:  # before Fig. 1 records anything
+            raise ValueError(f"--methods: unknown method {unknown[0]!r}; choose from {', '.join(ALL_METHODS)}")
+        if len(set(methods)) != len(methods):
+            raise ValueError(f"--methods names {next(m for m in methods if methods.count(m) > 1)!r} twice")
 
 
 def run(config: Config) -> int:
