@@ -26,7 +26,8 @@ def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None, sce
     """Read ``paths`` and check their observations (:func:`inference.engine.check_observations`);
     an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
     when ``strict``, else it is passed to ``on_skip(path, message)`` and left out. A damaged file read
-    up to its damage is kept and also reported. Episodes of one scenario share one
+    up to its damage is kept and also reported; so is one cut off before its end message (a killed recorder:
+    readable by design, so kept even with ``strict``). Episodes of one scenario share one
     :class:`~recorder.Scenario` (each file parses its own copy, ~0.5 MB of tables), the first read
     or the one in ``scenarios`` (sha256 -> scenario, updated). Returns the episodes read."""
     from tqdm import tqdm
@@ -50,6 +51,9 @@ def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None, sce
                 raise RecordingError(message)
             if on_skip is not None:
                 on_skip(p, message)
+        elif ep.end_reason is None and on_skip is not None:  # readable by design (crash safety): said, not refused
+            on_skip(p, f"{p}: cut off after step {ep.n_steps} with no end message (the recorder was stopped before "
+                       f"the episode ended); replaying its {ep.n_steps} steps, its end unknown")
         episodes.append(ep)
     return episodes
 

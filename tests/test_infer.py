@@ -417,3 +417,17 @@ def test_a_recording_named_twice_counts_once(tmp_path, rescue_recordings):
     folder = rescue_recordings[0].parent
     found = find_recordings([folder, rescue_recordings[0], f"{folder}/./"])
     assert len(found) == len(set(map(str, found))) == len(list(folder.glob("*.mcap")))
+
+
+def test_a_cut_off_recording_is_replayed_and_said(tmp_path, rescue_recordings, capsys):
+    """A file cut off before its end message (a killed recorder) is read up to the cut, by design; infer replays
+    it and says so by name, with --strict too (it used to pass without a word)."""
+    data = rescue_recordings[0].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    ep = read(cut)
+    assert ep.end_reason is None and 0 < ep.n_steps < read(rescue_recordings[0]).n_steps
+    for strict in ([], ["--strict"]):
+        assert main(["infer", str(cut), "--out", str(tmp_path / "r.parquet"), *strict]) == 0
+        err = capsys.readouterr().err
+        assert f"{cut}: cut off after step {ep.n_steps} with no end message" in err
