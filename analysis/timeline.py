@@ -419,6 +419,16 @@ def _part(rrd: Path) -> Path:
     return Path(rrd).with_name(f".{Path(rrd).name}.part")
 
 
+class StreamError(RuntimeError):
+    """A rerun sink that cannot be reached or written (``--connect`` to no viewer, a bad endpoint)."""
+
+
+def discard_stream(rrd: Path | None) -> None:
+    """Remove the temporary file of an atomic ``.rrd`` that will not be completed (an error, Ctrl-C)."""
+    if rrd is not None:
+        _part(rrd).unlink(missing_ok=True)
+
+
 def describe_sources(sources: Sequence, n_recordings: int, limit: int = 3) -> str:
     """What was replayed, for a recording name: the first ``limit`` sources and the count of recordings."""
     shown = [str(s) for s in list(sources)[:limit]] + (["…"] if len(sources) > limit else [])
@@ -447,7 +457,12 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
         sinks.append(rr.FileSink(str(_part(rrd) if atomic else rrd)))
     if connect is not None:
-        sinks.append(rr.GrpcSink(connect))
+        try:
+            sinks.append(rr.GrpcSink(connect))
+        except (RuntimeError, ValueError) as e:
+            discard_stream(rrd if atomic else None)
+            raise StreamError(f"--connect {connect}: {e} (a viewer's address looks like "
+                              f"rerun+http://127.0.0.1:9876/proxy)") from None
     if spawn:
         rec.spawn(connect=False)
         sinks.append(rr.GrpcSink())
@@ -462,8 +477,14 @@ def close_stream(rec, rrd: Path | None) -> None:
     """Flush and disconnect ``rec`` (writing the .rrd footer), then give an atomic .rrd its name."""
     import os
 
-    rec.flush()
-    rec.disconnect()
+    try:
+        rec.flush()
+        rec.disconnect()
+    except RuntimeError as e:  # a viewer that cannot be reached: the .rrd may lack what the viewer's sink held
+        if rrd is not None and _part(rrd).exists():
+            discard_stream(rrd)
+            raise StreamError(f"the rerun stream failed ({str(e).splitlines()[0]}); {rrd} was not written") from None
+        raise StreamError(f"the rerun stream failed: {str(e).splitlines()[0]}") from None
     if rrd is not None and _part(rrd).exists():
         os.replace(_part(rrd), rrd)
 

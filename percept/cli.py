@@ -17,7 +17,7 @@ COMMANDS = ("demo", "record", "inspect", "infer", "play", "view", "report", "exp
 
 
 _LIBRARY_ERRORS = (("inference.bank", "BankError"), ("inference.replay", "ReplayError"),
-                   ("cluster.executors", "ExecutorError"))
+                   ("cluster.executors", "ExecutorError"), ("analysis.timeline", "StreamError"))
 
 
 class CommandError(Exception):

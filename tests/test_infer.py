@@ -431,3 +431,22 @@ def test_a_cut_off_recording_is_replayed_and_said(tmp_path, rescue_recordings, c
         assert main(["infer", str(cut), "--out", str(tmp_path / "r.parquet"), *strict]) == 0
         err = capsys.readouterr().err
         assert f"{cut}: cut off after step {ep.n_steps} with no end message" in err
+
+
+def test_infer_leaves_no_half_timeline_on_interrupt_or_bad_viewer(tmp_path, rescue_recordings, capsys, monkeypatch):
+    """Ctrl-C during `percept infer --rrd` leaves neither the .rrd nor its temporary file; a --connect address
+    that is not one is an error naming the flag, not a traceback."""
+    import analysis.timeline as timeline
+
+    rrd = tmp_path / "t.rrd"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(timeline, "log_traces", interrupted)
+    assert main(["infer", str(rescue_recordings[0]), "--out", str(tmp_path / "r.parquet"), "--rrd", str(rrd)]) == 130
+    assert not rrd.exists() and not timeline._part(rrd).exists()
+    monkeypatch.undo()
+    capsys.readouterr()
+    assert main(["infer", str(rescue_recordings[0]), "--out", str(tmp_path / "c.parquet"), "--connect", "notaurl"]) == 2
+    assert "--connect notaurl: invalid endpoint" in capsys.readouterr().err

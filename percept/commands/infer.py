@@ -105,14 +105,9 @@ def run(config: Config) -> int:
     bounded whatever the number of recordings."""
     import sys
 
-    import polars as pl
-
-    from analysis.results import P_TRUE, RECORDING, STEP, ResultsWriter
-    from analysis.timeline import blueprint, close_stream, describe_sources, log_traces, open_stream
-    from inference.replay import ReplayError, iter_replay
+    from analysis.timeline import describe_sources, discard_stream
     from recorder import find_recordings
 
-    from recorder.provenance import resolved
     from .._io import check_output_file
     from ..cli import CommandError
 
@@ -141,6 +136,24 @@ def run(config: Config) -> int:
         options["likelihood"] = config.likelihood
     names = [Path(p).stem for p in inputs]
     replayed = describe_sources(config.recordings, len(inputs))
+    try:
+        return _write(config, inputs, options, names, replayed, on_skip, skipped, first)
+    except BaseException:
+        discard_stream(config.rrd)  # an error or Ctrl-C: no half-written timeline left beside the results
+        raise
+
+
+def _write(config, inputs, options, names, replayed, on_skip, skipped, first) -> int:
+    """:func:`run`'s replay, results file and timeline."""
+    import polars as pl
+
+    from analysis.results import P_TRUE, RECORDING, STEP, ResultsWriter
+    from analysis.timeline import blueprint, close_stream, log_traces, open_stream
+    from inference.replay import ReplayError, iter_replay
+    from recorder.provenance import resolved
+
+    from ..cli import CommandError
+
     rec = None
     n_traces, last_p = 0, []
     with ResultsWriter(config.out) as writer:
