@@ -10,6 +10,8 @@ what ``env.reset`` needs to replay it; the dataset's env spec carries the scenar
 
 from __future__ import annotations
 
+import re
+
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,10 +33,27 @@ def _require_minari():
     return minari, EpisodeBuffer
 
 
+# Minari's ``(namespace/)name-vN`` (minari.dataset.minari_dataset.DATASET_ID_RE), in ASCII, without empty, '.'
+# or '..' segments: an id is a path under the datasets folder, and minari makes its folders before it checks it
+_ID_SEGMENT = r"[A-Za-z0-9_-]+"
+DATASET_ID = re.compile(rf"(?:(?P<namespace>{_ID_SEGMENT}(?:/{_ID_SEGMENT})*)/)?{_ID_SEGMENT}-v\d+")
+
+
+def check_dataset_id(dataset_id: str) -> str:
+    """``dataset_id`` if it is a Minari id that stays inside the datasets folder, else a ValueError naming it."""
+    match = DATASET_ID.fullmatch(dataset_id)
+    if match is None or (match["namespace"] is not None and len(match["namespace"]) < 2):
+        raise ValueError(f"--dataset-id {dataset_id!r}: not a Minari dataset id: (namespace/)name-vN, with letters, "
+                         f"digits, '_' and '-' in each part, a namespace of two or more characters, e.g. "
+                         f"percept/rescue/planner-v0")
+    return dataset_id
+
+
 def default_dataset_id(episodes: Sequence[Episode]) -> str:
-    """``percept/<scenario>/<agents>-v0``, e.g. ``percept/rescue/planner-v0``."""
+    """``percept/<scenario>/<agents>-v0``, e.g. ``percept/rescue/planner-v0`` (a '.' of a scenario's name as
+    '_', which a Minari id cannot hold)."""
     agents = "-".join(sorted({e.agent for e in episodes}))
-    return f"percept/{episodes[0].scenario.name}/{agents}-v0"
+    return f"percept/{episodes[0].scenario.name.replace('.', '_')}/{agents}-v0"
 
 
 def export_minari(sources: Sequence[str | Path], dataset_id: str | None = None, author: str | None = None,
@@ -43,6 +62,8 @@ def export_minari(sources: Sequence[str | Path], dataset_id: str | None = None, 
     (default :func:`default_dataset_id`) under Minari's datasets folder (``MINARI_DATASETS_PATH``, else
     ``~/.minari/datasets``). Every recording must be of one scenario and carry its ground-truth
     rewards; recordings without an action are left out. Returns the :class:`minari.MinariDataset`."""
+    if dataset_id is not None:
+        check_dataset_id(dataset_id)
     minari, EpisodeBuffer = _require_minari()
     import gymnasium as gym
 
@@ -79,7 +100,7 @@ def export_minari(sources: Sequence[str | Path], dataset_id: str | None = None, 
             rewards=e.ground_truth.rewards[1:].astype(np.float64).tolist(),  # [T], into steps 1..T
             terminations=(ended & terminated).tolist(), truncations=(ended & ~terminated).tolist(),
         ))
-    dataset_id = dataset_id or default_dataset_id(episodes)
+    dataset_id = check_dataset_id(dataset_id or default_dataset_id(episodes))
     with warnings.catch_warnings():
         # author, email and code link are the user's to add; their absence is no error
         warnings.filterwarnings("ignore", message=r".*`(author|author_email|code_permalink)` is set to None.*")

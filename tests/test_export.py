@@ -49,3 +49,17 @@ def test_export_refuses_an_existing_dataset(tmp_path, monkeypatch, rescue_record
     assert minari.load_dataset("percept/rescue/planner-v0").total_episodes == 2
     assert main(["export", "minari", *files]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("dataset_id", ["../../escape-v0", "/abs/x-v0", "sp ace/x-v0", "a//b-v0", "noversion",
+                                        "x-v-1", "t/x-v0", ""])
+def test_export_refuses_a_bad_dataset_id_before_touching_disk(tmp_path, monkeypatch, rescue_recordings, capsys,
+                                                                dataset_id):
+    """A dataset id that is not Minari's (namespace/)name-vN, or would leave the datasets folder, is refused
+    naming the flag before any folder is made (minari made ID/data first, even outside the datasets folder)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    monkeypatch.chdir(tmp_path)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    assert main(["export", "minari", str(rescue_recordings[0]), "--dataset-id", dataset_id]) == 2
+    assert "--dataset-id" in capsys.readouterr().err
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
