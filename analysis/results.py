@@ -168,9 +168,14 @@ def fill_to_horizon(frame: pl.DataFrame | pl.LazyFrame, horizon: int) -> pl.Data
     """The results with every trace carried forward to step ``horizon``: a finished episode's last
     row repeated at each later step, with the boolean column ``ended`` True on those copies (step >
     ``n_steps``) and False on recorded steps. A plain ``group_by("method", "step")`` mean of
-    ``p_true`` over this frame is the paper's statistic, :func:`analysis.metrics.p_true_by_step`."""
+    ``p_true`` over this frame is the paper's statistic, :func:`analysis.metrics.p_true_by_step`. A frame
+    filled already is filled anew from its recorded rows (the same rows for the same ``horizon``)."""
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 0:
+        raise ValueError(f"horizon must be a non-negative integer, got {horizon!r}")
     lf = frame.lazy()
     names = lf.collect_schema().names()
+    if ENDED in names:  # the copies of an earlier fill go; the recorded rows are filled again
+        lf = lf.filter(~pl.col(ENDED)).drop(ENDED)
     key = [c for c in TRACE_COLUMNS if c in names]
     steps = pl.LazyFrame({"_s": list(range(int(horizon) + 1))}, schema={"_s": pl.Int64})
     tail = (lf.filter(pl.col(STEP) == pl.col(N_STEPS)).join(steps, how="cross")

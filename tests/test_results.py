@@ -5,6 +5,7 @@ import json
 
 import polars as pl
 import pyarrow.parquet as pq
+import pytest
 from polars.testing import assert_frame_equal
 
 from analysis import metrics as M
@@ -70,6 +71,11 @@ def test_fill_to_horizon_gives_the_papers_statistic_with_a_plain_group_by(tmp_pa
     assert_frame_equal(got, expected)
     # the statistics are unchanged on the filled table
     assert_frame_equal(M.p_true_by_step(filled.drop(R.ENDED)), M.p_true_by_step(raw))
+    # filling a filled table again changes nothing (it duplicated every copy); a horizon that is not a step count
+    assert_frame_equal(R.fill_to_horizon(filled, 100), filled, check_dtypes=False)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="horizon must be a non-negative integer"):
+            R.fill_to_horizon(raw, bad)
 
 
 def test_scan_results_reads_hive_partitions(tmp_path):
