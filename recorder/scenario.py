@@ -302,19 +302,10 @@ def parse_scenario(text: str, origin: str = "<string>") -> Scenario:
             if not math.isfinite(value):
                 raise fail(f"{table}.{key}", f"must be a finite number, got {value!r}")
 
-    for field in ("dynamics.p_intended", "observation.p_correct"):
-        table, key = field.split(".")
-        if not 0.0 <= values[table][key] <= 1.0:
-            raise fail(field, f"must lie in [0, 1], got {values[table][key]}")
-    if not 0.0 <= values["reward"]["gamma"] <= _RANGES["reward.gamma"][1]:
-        raise fail("reward.gamma", f"must lie in [0, {_RANGES['reward.gamma'][1]:g}] (below 1 for value iteration "
-                                   f"to converge in few sweeps), got {values['reward']['gamma']!r}")
     horizon = values["episode"]["horizon"]
     if not isinstance(horizon, int) or horizon < 1:
         raise fail("episode.horizon", f"must be an integer of at least 1, got {horizon!r}")
-    if values["human"]["eta"] < 0:
-        raise fail("human.eta", f"must be non-negative, got {values['human']['eta']}")
-    for field, (low, high) in _RANGES.items():
+    for field, (low, high) in _RANGES.items():  # probabilities in [0, 1], γ in [0, 0.999], η in [0, 10⁴], …
         table, key = field.split(".")
         if not low <= values[table][key] <= high:
             raise fail(field, f"must lie in [{low:g}, {high:g}], got {values[table][key]!r}")
