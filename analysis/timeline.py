@@ -481,10 +481,10 @@ def close_stream(rec, rrd: Path | None) -> None:
         rec.flush()
         rec.disconnect()
     except RuntimeError as e:  # a viewer that cannot be reached: the .rrd may lack what the viewer's sink held
-        if rrd is not None and _part(rrd).exists():
-            discard_stream(rrd)
-            raise StreamError(f"the rerun stream failed ({str(e).splitlines()[0]}); {rrd} was not written") from None
-        raise StreamError(f"the rerun stream failed: {str(e).splitlines()[0]}") from None
+        lost = rrd is not None and _part(rrd).exists()
+        discard_stream(rrd)
+        raise StreamError(f"the rerun stream failed ({str(e).splitlines()[0]})"
+                          + (f"; {rrd} was not written" if lost else "")) from None
     if rrd is not None and _part(rrd).exists():
         os.replace(_part(rrd), rrd)
 

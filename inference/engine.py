@@ -195,15 +195,21 @@ class Belief:
         return self.method.action_probs(self.state)
 
 
+def valid_weights(prior: np.ndarray) -> bool:
+    """Whether ``prior`` (float64) is a 1-D array of finite, non-negative weights with a positive, finite sum."""
+    if prior.ndim != 1 or (prior < 0).any() or not np.isfinite(prior).all():
+        return False
+    with np.errstate(over="ignore"):
+        return bool(0 < prior.sum() < np.inf)
+
+
 def _prior(prior: np.ndarray | None, n_theta: int) -> np.ndarray:
     if prior is None:
         return np.full(n_theta, -np.log(n_theta))
     prior = np.asarray(prior, dtype=np.float64)
-    with np.errstate(over="ignore"):
-        total = prior.sum() if prior.shape == (n_theta,) else np.nan
-    if prior.shape != (n_theta,) or (prior < 0).any() or not np.isfinite(prior).all() or not 0 < total < np.inf:
-        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive, finite sum, got "
-                         f"{'shape ' + str(prior.shape) if prior.shape != (n_theta,) else 'sum ' + str(total)}")
+    if prior.shape != (n_theta,) or not valid_weights(prior):
+        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive, finite sum, got shape "
+                         f"{prior.shape}")
     with np.errstate(divide="ignore"):
         return np.log(prior / prior.sum())
 

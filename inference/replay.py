@@ -14,7 +14,7 @@ import numpy as np
 from recorder import ImpossibleRecording, RecordingError, read
 from recorder.scenario import MODEL_BYTES_LIMIT, check_has_cells
 
-from .engine import check_observations, run_batch
+from .engine import check_observations, run_batch, valid_weights
 from .methods import make_method, method_provenance
 
 
@@ -76,9 +76,7 @@ def parse_prior(spec: str | None, n_theta: int | None):
         prior = np.asarray(values, dtype=np.float64)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, ValueError, TypeError) as e:
         raise ValueError(f"{where}: expected comma-separated weights or a JSON list of numbers ({e})") from None
-    with np.errstate(over="ignore"):
-        total = prior.sum() if prior.ndim == 1 else np.nan
-    if prior.ndim != 1 or not np.isfinite(prior).all() or (prior < 0).any() or not 0 < total < np.inf:
+    if not valid_weights(prior):
         raise ValueError(f"{where}: weights must be finite, non-negative numbers with a positive, finite sum")
     if n_theta is not None and prior.shape != (n_theta,):
         raise ValueError(f"--prior has {prior.size} values, the scenario has {n_theta} configurations")

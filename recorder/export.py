@@ -100,7 +100,7 @@ def export_minari(sources: Sequence[str | Path], dataset_id: str | None = None, 
             rewards=e.ground_truth.rewards[1:].astype(np.float64).tolist(),  # [T], into steps 1..T
             terminations=(ended & terminated).tolist(), truncations=(ended & ~terminated).tolist(),
         ))
-    dataset_id = check_dataset_id(dataset_id or default_dataset_id(episodes))
+    dataset_id = dataset_id or check_dataset_id(default_dataset_id(episodes))
     with warnings.catch_warnings():
         # author, email and code link are the user's to add; their absence is no error
         warnings.filterwarnings("ignore", message=r".*`(author|author_email|code_permalink)` is set to None.*")

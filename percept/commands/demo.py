@@ -43,7 +43,8 @@ def run(config: Config) -> int:
 
     from .._io import check_output_folder
 
-    check_has_cells(load_scenario(config.scenario))  # before anything is recorded
+    scenario = load_scenario(config.scenario)
+    check_has_cells(scenario)  # before anything is recorded
     check_output_folder(config.out, "--out")
     t0 = time.perf_counter()
     rec_dir = config.out / "recordings"
@@ -54,9 +55,8 @@ def run(config: Config) -> int:
                                  rrd=config.out / "demo.rrd")
     infer_cmd.run(infer_cfg)
     frame = pl.read_parquet(infer_cfg.out)
-    horizon = load_scenario(config.scenario).horizon
     # the paper's steps (its maze's horizon is 100), those of a shorter horizon cut at it
-    cut = min(horizon, max(M.HEADLINE_STEPS))
+    cut = min(scenario.horizon, max(M.HEADLINE_STEPS))
     steps = (*[k for k in M.HEADLINE_STEPS if k < cut], cut)
     last = steps[-1]
     head = M.headline(frame, steps).row(0, named=True)

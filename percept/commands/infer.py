@@ -72,8 +72,7 @@ class Config(ExecutorOptions):
             reads = reads - {"--eta"}
         if reads is not None:  # a method registered by a plugin reads what it reads
             for flag in (f for f, on in given.items() if on and f not in reads):
-                raise ValueError(f"{flag} plays no part in method {self.method!r}, which reads "
-                                 f"{', '.join(sorted(reads)) or 'none of --eta, --bank, --likelihood, --behaviour, --use-actions'}"
+                raise ValueError(f"{flag} plays no part in method {self.method!r}, which reads {', '.join(sorted(reads))}"
                                  f" (results would record a setting that was not used)")
 
 
