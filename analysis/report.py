@@ -82,9 +82,10 @@ def scenarios_of(sources) -> dict[str, list[Path]]:
     return found
 
 
-def one_scenario(sources, scenario: str | None = None) -> pl.LazyFrame:
+def one_scenario(sources, scenario: str | None = None) -> tuple[pl.LazyFrame, list]:
     """The results of ``sources`` as one lazy frame of a single scenario: ``scenario``'s rows, or, where it is
-    None, those of the only scenario there is (:func:`analysis.results.scan_results`, as before). A
+    None, those of the only scenario there is (:func:`analysis.results.scan_results`, as before); and the
+    sources it read (``sources`` itself, or the files holding ``scenario``'s rows), for their provenance. A
     ValueError names the scenarios and their files where there are several and none is chosen (their
     posteriors have different widths, and pooled statistics would mix mazes) or where the chosen one is
     absent."""
@@ -94,7 +95,7 @@ def one_scenario(sources, scenario: str | None = None) -> pl.LazyFrame:
     if scenario is not None and scenario not in names:
         raise ValueError(f"--scenario {scenario}: not in the results (they hold {', '.join(sorted(names)) or 'no scenario column'})")
     if len(names) <= 1:
-        return lf
+        return lf, list(sources) if isinstance(sources, list | tuple) else [sources]
     found = scenarios_of(sources)
     if scenario is None:
         listed = "; ".join(f"{name} ({', '.join(map(str, files[:2]))}{', …' if len(files) > 2 else ''})"
@@ -108,13 +109,14 @@ def one_scenario(sources, scenario: str | None = None) -> pl.LazyFrame:
             width = part.select(pl.col(R.POSTERIOR).first().list.len()).collect().item()
             part = part.with_columns(pl.col(R.POSTERIOR).list.to_array(width))
         parts.append(part)
-    return parts[0] if len(parts) == 1 else pl.concat(parts, how="diagonal_relaxed")
+    return (parts[0] if len(parts) == 1 else pl.concat(parts, how="diagonal_relaxed")), found[scenario]
 
 
-def report_from_results(sources, out: Path, scenario: str | None = None) -> Path:
+def report_from_results(sources, out: Path, scenario: str | None = None,
+                        selected: tuple[pl.LazyFrame, list] | None = None) -> Path:
     """Figures and tables of any results parquet files (``percept report``), of one scenario (see
-    :func:`one_scenario`)."""
-    lf = one_scenario(sources, scenario)  # lazy: the statistics stream over the files
+    :func:`one_scenario`; ``selected``: its result, where the caller has it already)."""
+    lf, read = selected if selected is not None else one_scenario(sources, scenario)  # lazy: streamed
     out = Path(out)
     figures = F.standard_figures(lf, out)
     counts = (lf.group_by(R.METHOD).agg(pl.col(R.RECORDING).n_unique().alias("recordings"), pl.len().alias("rows"))
@@ -122,6 +124,6 @@ def report_from_results(sources, out: Path, scenario: str | None = None) -> Path
     preamble = "Inputs: " + ", ".join(f"`{s}`" for s in ([sources] if isinstance(sources, (str, Path)) else sources))
     if scenario is not None:
         preamble += f" (scenario `{scenario}`)"
-    provenance = markdown_table(R.provenance_table(sources if scenario is None else scenarios_of(sources)[scenario]))
+    provenance = markdown_table(R.provenance_table(read))
     return write_report(out, "percept report", [("Inputs", markdown_table(counts)), ("Provenance", provenance),
                                                 *summary_sections(lf)], figures, preamble)

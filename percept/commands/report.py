@@ -39,7 +39,7 @@ def run(config: Config) -> int:
                     raise CommandError(f"{source}: not a parquet file (percept report reads the results of "
                                        f"`percept infer` or `percept experiment`)")
     try:
-        one_scenario(config.results, config.scenario)  # before anything is written
+        selected = one_scenario(config.results, config.scenario)  # before anything is written
     except FileNotFoundError as e:
         raise CommandError(str(e)) from None
     except ValueError as e:
@@ -49,7 +49,7 @@ def run(config: Config) -> int:
         raise CommandError(f"{', '.join(map(str, config.results))}: cannot read as results ({first})") from None
     check_output_folder(config.out, "--out")
     try:
-        path = report_from_results(config.results, config.out, config.scenario)
+        path = report_from_results(config.results, config.out, config.scenario, selected)
     except FileNotFoundError as e:
         raise CommandError(str(e)) from None
     except (pl.exceptions.PolarsError, OSError) as e:
