@@ -435,6 +435,33 @@ def describe_sources(sources: Sequence, n_recordings: int, limit: int = 3) -> st
     return f"{', '.join(shown)} ({n_recordings} recording{'s' if n_recordings != 1 else ''})"
 
 
+def check_connect(url: str, timeout: float = 3.0):
+    """The gRPC sink for ``--connect url``, or :class:`StreamError` if ``url`` is no viewer address or
+    nothing accepts a TCP connection at its host and port. rerun's gRPC sink waits for a viewer without
+    end (``set_sinks`` with a blueprint blocked over 10 minutes in rerun-sdk 0.41, deaf to SIGTERM), so an
+    absent viewer is found here, before anything is logged; commands call it before their long work."""
+    import socket
+    from urllib.parse import urlsplit
+
+    import rerun as rr
+
+    try:
+        sink = rr.GrpcSink(url)
+    except (RuntimeError, ValueError) as e:
+        raise StreamError(f"--connect {url}: {e} (a viewer's address looks like "
+                          f"rerun+http://127.0.0.1:9876/proxy)") from None
+    parts = urlsplit(url)
+    host, port = parts.hostname or "127.0.0.1", parts.port or 9876
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except OSError as e:
+        why = e.strerror or str(e) or type(e).__name__
+        raise StreamError(f"--connect {url}: no rerun viewer is listening at {host}:{port} ({why}); start "
+                          f"one first (`rerun`, whose address it prints), or write --rrd FILE and open it "
+                          f"later") from None
+    return sink
+
+
 def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = False, connect: str | None = None,
                 default_blueprint=None, strict: bool | None = None, name: str | None = None,
                 properties: dict | None = None, atomic: bool = False):
@@ -458,11 +485,10 @@ def open_stream(application_id: str, rrd: Path | None = None, spawn: bool = Fals
         sinks.append(rr.FileSink(str(_part(rrd) if atomic else rrd)))
     if connect is not None:
         try:
-            sinks.append(rr.GrpcSink(connect))
-        except (RuntimeError, ValueError) as e:
+            sinks.append(check_connect(connect))
+        except StreamError:
             discard_stream(rrd if atomic else None)
-            raise StreamError(f"--connect {connect}: {e} (a viewer's address looks like "
-                              f"rerun+http://127.0.0.1:9876/proxy)") from None
+            raise
     if spawn:
         rec.spawn(connect=False)
         sinks.append(rr.GrpcSink())

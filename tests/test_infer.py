@@ -450,3 +450,22 @@ def test_infer_leaves_no_half_timeline_on_interrupt_or_bad_viewer(tmp_path, resc
     capsys.readouterr()
     assert main(["infer", str(rescue_recordings[0]), "--out", str(tmp_path / "c.parquet"), "--connect", "notaurl"]) == 2
     assert "--connect notaurl: invalid endpoint" in capsys.readouterr().err
+
+
+def test_infer_connect_to_no_viewer_is_refused_before_the_replay(tmp_path, rescue_recordings, capsys):
+    """`--connect` to an address where no viewer listens ends at once with an error naming the address
+    (rerun's gRPC sink would wait for a viewer without end), before any results are written."""
+    import socket
+    import time
+
+    with socket.socket() as s:  # a port nothing listens on once this closes
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    out, rrd = tmp_path / "r.parquet", tmp_path / "t.rrd"
+    start = time.monotonic()
+    assert main(["infer", str(rescue_recordings[0]), "--out", str(out), "--rrd", str(rrd), "--connect", url]) == 2
+    assert time.monotonic() - start < 30
+    err = capsys.readouterr().err
+    assert f"--connect {url}: no rerun viewer is listening at 127.0.0.1:{port}" in err
+    assert not out.exists() and not rrd.exists()

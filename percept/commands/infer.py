@@ -104,7 +104,7 @@ def run(config: Config) -> int:
     bounded whatever the number of recordings."""
     import sys
 
-    from analysis.timeline import describe_sources, discard_stream
+    from analysis.timeline import check_connect, describe_sources, discard_stream
     from recorder import find_recordings
 
     from .._io import check_output_file
@@ -121,6 +121,8 @@ def run(config: Config) -> int:
     check_output_file(config.out, "--out", inputs)
     if config.rrd is not None:
         check_output_file(config.rrd, "--rrd", [*inputs, config.out])
+    if config.connect is not None:
+        check_connect(config.connect)  # before the replay, which an absent viewer would otherwise waste
     skipped: list[str] = []
     first: list[str] = []
 
