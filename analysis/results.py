@@ -167,7 +167,9 @@ def provenance_metadata(frame: pl.DataFrame | pl.LazyFrame, config: dict | None 
 def fill_to_horizon(frame: pl.DataFrame | pl.LazyFrame, horizon: int) -> pl.DataFrame:
     """The results with every trace carried forward to step ``horizon``: a finished episode's last
     row repeated at each later step, with the boolean column ``ended`` True on those copies (step >
-    ``n_steps``) and False on recorded steps. A plain ``group_by("method", "step")`` mean of
+    ``n_steps``) and False on recorded steps. A recording cut off before its end (``end_reason`` null) is
+    carried forward as well, as :func:`analysis.metrics.at_steps` carries it; filter on ``end_reason`` to
+    leave it out. A plain ``group_by("method", "step")`` mean of
     ``p_true`` over this frame is the paper's statistic, :func:`analysis.metrics.p_true_by_step`. A frame
     filled already is filled anew from its recorded rows (the same rows for the same ``horizon``)."""
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 0:

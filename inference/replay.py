@@ -46,11 +46,11 @@ def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None, sce
                 on_skip(p, f"skipped {e}")
             continue
         if ep.damage is not None:
-            message = f"{p}: {ep.damage}; replaying the {ep.n_steps} steps before it"
             if strict:
-                raise RecordingError(message)
+                raise RecordingError(f"{p}: {ep.damage}; --strict refuses a damaged recording (without it the "
+                                     f"{ep.n_steps} steps before the damage are read)")
             if on_skip is not None:
-                on_skip(p, message)
+                on_skip(p, f"{p}: {ep.damage}; replaying the {ep.n_steps} steps before it")
         elif ep.end_reason is None and on_skip is not None:  # readable by design (crash safety): said, not refused
             on_skip(p, f"{p}: cut off after step {ep.n_steps} with no end message (the recorder was stopped before "
                        f"the episode ended); replaying its {ep.n_steps} steps, its end unknown")

@@ -178,3 +178,22 @@ def test_corrupt_metadata_and_chunks_are_reported(tmp_path, rescue_recordings):
     assert ep.damage is not None and "chunk at byte" in ep.damage and ep.recovered
     assert 0 < len(ep.observations) < len(full.observations)
     assert np.array_equal(ep.observations, full.observations[: len(ep.observations)])
+
+
+def test_a_damaged_recording_is_replayed_up_to_the_damage_and_refused_with_strict(tmp_path, rescue_recordings,
+                                                                                   capsys):
+    """Without --strict a damaged recording is read up to the chunk before the damage, with a warning that
+    says so; with --strict the command stops, and its error says the recording was refused, not replayed."""
+    data = bytearray(rescue_recordings[3].read_bytes())
+    frames = [j for j in range(len(data)) if data.startswith(b"\x28\xb5\x2f\xfd", j)]
+    data[frames[3] + 12] ^= 0x10
+    bad = tmp_path / "flip.mcap"
+    bad.write_bytes(bytes(data))
+    n = read(bad).n_steps
+    assert main(["view", str(bad), "--rrd", str(tmp_path / "v.rrd")]) == 0
+    assert f"replaying the {n} steps before it" in capsys.readouterr().err
+    for command in (["view", str(bad), "--rrd", str(tmp_path / "s.rrd")],
+                    ["infer", str(bad), "--out", str(tmp_path / "s.parquet")]):
+        assert main([*command, "--strict"]) == 2
+        err = capsys.readouterr().err
+        assert f"{bad}: " in err and "--strict refuses a damaged recording" in err and "replaying" not in err
