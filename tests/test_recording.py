@@ -197,3 +197,13 @@ def test_a_damaged_recording_is_replayed_up_to_the_damage_and_refused_with_stric
         assert main([*command, "--strict"]) == 2
         err = capsys.readouterr().err
         assert f"{bad}: " in err and "--strict refuses a damaged recording" in err and "replaying" not in err
+
+
+def test_record_progress_counts_the_steps_written(tmp_path, capsys):
+    """The record bar's postfix counts the steps written (step 0 included), so episodes of a long horizon
+    show they run; at the end it shows every step of every recording."""
+    out = tmp_path / "runs"
+    assert main(["record", "--theta", "0,3", "--episodes", "2", "--seed", "4", "--out", str(out)]) == 0
+    bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
+    steps = sum(read(p).n_steps + 1 for p in sorted(out.glob("*.mcap")))
+    assert f"4/4 [" in bar and bar.endswith(f", {steps} steps]")

@@ -89,8 +89,7 @@ def run(config: Config) -> int:
             try:
                 paths = record(scenario, agent, thetas, config.episodes, config.seed, config.out, recorded_config(config),
                                flush_every_steps=config.flush_every_steps, overwrite=config.overwrite,
-                               foxglove=config.foxglove,
-                               progress=lambda done, steps: bar.update(done))
+                               foxglove=config.foxglove, progress=_step_counter(bar))
             except FileExistsError as e:
                 raise CommandError(str(e)) from None
     print(f"wrote {len(paths)} recordings of {scenario.name!r} ({agent.name}, θ {config.theta}, seed {config.seed}) "
@@ -134,3 +133,22 @@ def recorded_config(config: Config) -> dict:
     from recorder.provenance import resolved
 
     return {k: v for k, v in resolved(config).items() if k not in ("executor", "address")}
+
+
+def _step_counter(bar, every_s: float = 0.5):
+    """The recorder's ``progress(finished, active)`` callback for ``bar``: finished episodes advance it,
+    and its postfix counts the steps written, so a long horizon's episodes show they are running."""
+    import time
+
+    written, shown = 0, 0.0
+
+    def progress(finished: int, active: int) -> None:
+        nonlocal written, shown
+        written += active
+        if finished or time.monotonic() - shown >= every_s:  # an episode's end shows the count it ends at
+            shown = time.monotonic()
+            bar.set_postfix_str(f"{written} steps", refresh=False)
+        bar.update(finished)
+
+    return progress
+
