@@ -206,4 +206,4 @@ def test_record_progress_counts_the_steps_written(tmp_path, capsys):
     assert main(["record", "--theta", "0,3", "--episodes", "2", "--seed", "4", "--out", str(out)]) == 0
     bar = capsys.readouterr().err.replace("\r", "\n").strip().splitlines()[-1]
     steps = sum(read(p).n_steps + 1 for p in sorted(out.glob("*.mcap")))
-    assert f"4/4 [" in bar and bar.endswith(f", {steps} steps]")
+    assert "4/4 [" in bar and bar.endswith(f", {steps} steps]")
