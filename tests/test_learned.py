@@ -189,6 +189,18 @@ def test_merging_parts_checks_them(tiny, tmp_path):
         merge_parts(tiny, tmp_path, [part], config, 0.0)
     with pytest.raises(BankError, match="train_config"):
         merge_parts(tiny, tmp_path, [part], preset("quick", seed=5, **MEMBERS), 0.0)
+    # a part whose per-θ figures another percept version wrote: the error names the part to train anew
+    import json
+
+    from inference.training.pipeline import PART_FILE
+
+    rest = train(tiny, part_folder(tmp_path, 1), config, progress=False, members=list(range(3, tiny.n_theta)))
+    meta = json.loads((rest / PART_FILE).read_text())
+    dropped = sorted(meta["per_theta"])[-1]
+    del meta["per_theta"][dropped]
+    (rest / PART_FILE).write_text(json.dumps(meta))
+    with pytest.raises(BankError, match=rf"lacks {dropped}\): .*remove {rest} and run again with --resume"):
+        merge_parts(tiny, tmp_path, [part, rest], config, 0.0)
     with pytest.raises(ValueError, match="increasing θ indices"):
         train(tiny, tmp_path / "x", config, progress=False, members=[2, 1])
     import torch as _torch

@@ -116,8 +116,15 @@ def merge_parts(scenario: Scenario, out: Path, parts: list[Path], config: TrainC
         per = meta["per_theta"]
         if keys is None and isinstance(per, dict):
             keys = sorted(per)  # the first part's figures: every part must have the same
-        if not isinstance(per, dict) or sorted(per) != keys \
-                or any(not isinstance(v, list) or len(v) != len(members) for v in per.values()):
+        if isinstance(per, dict) and sorted(per) != keys:
+            missing, extra = sorted(set(keys) - set(per)), sorted(set(per) - set(keys))
+            older = folder if missing else parts[0]  # a newer percept writes more figures
+            raise BankError(f"{meta_path}: field 'per_theta' has other figures than {parts[0]}'s"
+                            + (f" (lacks {', '.join(missing)})" if missing else "")
+                            + (f" (adds {', '.join(extra)})" if extra else "")
+                            + f": parts written by different percept versions; remove {older} and run "
+                              f"again with --resume to train that group anew")
+        if not isinstance(per, dict) or any(not isinstance(v, list) or len(v) != len(members) for v in per.values()):
             raise BankError(f"{meta_path}: field 'per_theta' needs the same figures as the other parts, one per member")
         metas.append(meta)
         tensors.append(t)
