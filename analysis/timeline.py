@@ -451,7 +451,7 @@ def check_connect(url: str, timeout: float = 3.0):
         raise StreamError(f"--connect {url}: {e} (a viewer's address looks like "
                           f"rerun+http://127.0.0.1:9876/proxy)") from None
     parts = urlsplit(url)
-    host, port = parts.hostname or "127.0.0.1", parts.port or 9876
+    host, port = parts.hostname or "127.0.0.1", parts.port or (443 if parts.scheme.endswith("https") else 9876)
     try:
         socket.create_connection((host, port), timeout=timeout).close()
     except OSError as e:

@@ -191,6 +191,7 @@ def test_merging_parts_checks_them(tiny, tmp_path):
         merge_parts(tiny, tmp_path, [part], preset("quick", seed=5, **MEMBERS), 0.0)
     # a part whose per-θ figures another percept version wrote: the error names the part to train anew
     import json
+    import re
 
     from inference.training.pipeline import PART_FILE
 
@@ -199,7 +200,7 @@ def test_merging_parts_checks_them(tiny, tmp_path):
     dropped = sorted(meta["per_theta"])[-1]
     del meta["per_theta"][dropped]
     (rest / PART_FILE).write_text(json.dumps(meta))
-    with pytest.raises(BankError, match=rf"lacks {dropped}\): .*remove {rest} and run again with --resume"):
+    with pytest.raises(BankError, match=rf"lacks {dropped}\): .*remove {re.escape(str(rest))} and run again with --resume"):
         merge_parts(tiny, tmp_path, [part, rest], config, 0.0)
     with pytest.raises(ValueError, match="increasing θ indices"):
         train(tiny, tmp_path / "x", config, progress=False, members=[2, 1])

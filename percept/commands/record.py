@@ -151,4 +151,3 @@ def _step_counter(bar, every_s: float = 0.5):
         bar.update(finished)
 
     return progress
-
