@@ -208,8 +208,8 @@ def _prior(prior: np.ndarray | None, n_theta: int) -> np.ndarray:
         return np.full(n_theta, -np.log(n_theta))
     prior = np.asarray(prior, dtype=np.float64)
     if prior.shape != (n_theta,) or not valid_weights(prior):
-        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive, finite sum, got shape "
-                         f"{prior.shape}")
+        got = f"shape {prior.shape}" if prior.shape != (n_theta,) else "weights that are not"  # say what failed
+        raise ValueError(f"prior must be {n_theta} non-negative numbers with a positive, finite sum, got {got}")
     with np.errstate(divide="ignore"):
         return np.log(prior / prior.sum())
 

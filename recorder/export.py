@@ -11,7 +11,6 @@ what ``env.reset`` needs to replay it; the dataset's env spec carries the scenar
 from __future__ import annotations
 
 import re
-
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
