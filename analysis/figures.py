@@ -132,8 +132,8 @@ def fig_eta(by_step: pl.DataFrame, path: Path, eta_col: str = R.ETA, title: str 
     return _save(fig, path)
 
 
-def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_1_100",
-                 title: str = "mean P(true θ), steps 1-100") -> Path:
+def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_steps",
+                 title: str = "mean P(true θ) over the steps") -> Path:
     """Heat map of ``value`` over (simulated human's η, model's η): columns ``human_eta``, ``eta``."""
     plt = _plt()
     hs = sorted(grid["human_eta"].unique().to_list())

@@ -18,6 +18,10 @@ from . import results as R
 TRACE_KEY = R.TRACE_COLUMNS  # what identifies one posterior trace (one home: analysis.results)
 Z_95 = 1.959963984540054
 HEADLINE_STEPS = (14, 30, 50, 100)
+"""the paper's steps (its maze's horizon is 100); a scenario's own horizon cuts them (:func:`headline_steps`)"""
+PAPER_SPAN = 100
+"""the steps a statistic spans where the results do not say their scenario's horizon (files written before the
+``horizon`` column): the paper's 100, or the longest recording where that is longer"""
 
 
 def _lazy(frame: pl.DataFrame | pl.LazyFrame) -> pl.LazyFrame:
@@ -36,6 +40,25 @@ def at_steps(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int]) -> pl.Laz
             .rename({R.STEP: "source_step"}).rename({"_target": R.STEP}))
 
 
+def span(frame: pl.DataFrame | pl.LazyFrame) -> int:
+    """The last step the statistics of ``frame`` span: its scenario's horizon (column ``horizon``; the longest
+    where several are pooled), or where the results predate that column, :data:`PAPER_SPAN` or the longest
+    recording's steps, whichever is more. A recording that ended sooner counts with its last posterior."""
+    lf = _lazy(frame)
+    names = lf.collect_schema().names()
+    col = R.HORIZON if R.HORIZON in names else R.N_STEPS
+    longest = lf.select(pl.col(col).max()).pipe(R.collect).item()
+    if longest is None:
+        return PAPER_SPAN
+    return int(longest) if col == R.HORIZON else max(PAPER_SPAN, int(longest))
+
+
+def headline_steps(last: int) -> tuple[int, ...]:
+    """The paper's steps (:data:`HEADLINE_STEPS`) before ``last``, then ``last`` (a horizon of 100 gives
+    the paper's own; of 60: 14, 30, 50, 60; of 200: 14, 30, 50, 100, 200)."""
+    return (*[k for k in HEADLINE_STEPS if k < last], last)
+
+
 def _mean_band(col: str, name: str) -> list[pl.Expr]:
     """The mean of ``col`` (values in [0, 1]) with a 95 % Wilson score interval: a mean p of n values
     in [0, 1] has variance at most p(1 - p) / n, so the interval of a proportion bounds it, and it
@@ -48,8 +71,10 @@ def _mean_band(col: str, name: str) -> list[pl.Expr]:
             n.alias("recordings")]
 
 
-def p_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Mean P(true θ) at each step with a 95 % Wilson score band (see :func:`_mean_band`): Fig. 4."""
+def p_true_by_step(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Mean P(true θ) at each step (default 0.. :func:`span`) with a 95 % Wilson score band (see
+    :func:`_mean_band`): Fig. 4."""
+    steps = range(span(frame) + 1) if steps is None else steps
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).pipe(R.collect))
 
@@ -59,18 +84,22 @@ def mean_p_true(frame, steps: Sequence[int], by: Sequence[str] = (R.METHOD,)) ->
     return p_true_by_step(frame, steps, by).select(*by, R.STEP, "mean_p_true", "recordings")
 
 
-def headline(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """One row per group, one column ``p_true@k`` per step, and the mean over steps 1..100."""
+def headline(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """One row per group, one column ``p_true@k`` per step (default :func:`headline_steps` of the
+    :func:`span`), and the mean over steps 1.. :func:`span` (``mean_p_true_steps``)."""
+    steps = headline_steps(span(frame)) if steps is None else steps
     wide = (mean_p_true(frame, steps, by)
             .with_columns(pl.format("p_true@{}", pl.col(R.STEP)).alias("_col"))
             .pivot(on="_col", index=list(by), values="mean_p_true"))
-    return wide.join(mean_p_true_1_100(frame, by), on=list(by)).sort(*by)
+    return wide.join(mean_p_true_over_steps(frame, by), on=list(by)).sort(*by)
 
 
-def mean_p_true_1_100(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Mean P(true θ) over steps 1..100 per group (column ``mean_p_true_1_100``): the headline's summary figure."""
-    return (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
-            .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_1_100")).sort(*by).pipe(R.collect))
+def mean_p_true_over_steps(frame, by: Sequence[str] = (R.METHOD,), last: int | None = None) -> pl.DataFrame:
+    """Mean P(true θ) over steps 1..``last`` (default :func:`span`: the horizon) per group (column
+    ``mean_p_true_steps``): the headline's summary figure."""
+    last = span(frame) if last is None else last
+    return (at_steps(frame, range(1, last + 1)).filter(pl.col(R.P_TRUE).is_not_null())
+            .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_steps")).sort(*by).pipe(R.collect))
 
 
 # the paper's comparison: each method beside the exact filter that has the same information
@@ -78,19 +107,20 @@ COMPARISON_PAIRS = (("learned", "exact"), ("trajectory", "exact-blind"))
 
 
 def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
-    """The paper's headline, each method beside its exact limit: mean P(true θ) over steps 1..100 of
+    """The paper's headline, each method beside its exact limit: mean P(true θ) over steps 1.. :func:`span` of
     ``learned`` and ``exact`` (behaviour modelled), ``trajectory`` and ``exact-blind`` (behaviour
     ignored), the ratio of each method to its limit, and the two gaps: ``gap_methods`` = learned −
     trajectory (what modelling behaviour buys the learned method) and ``gap_limits`` = exact −
     exact-blind (what it can buy at most, given the data), and each ratio's 95 % interval over the recordings
     (``learned/exact_lo`` / ``_hi``, :func:`ratio_interval`). One row per group of ``by``."""
-    means = mean_p_true_1_100(frame, by=(*by, R.METHOD))
+    last = span(frame)
+    means = mean_p_true_over_steps(frame, by=(*by, R.METHOD), last=last)
     names = [m for pair in COMPARISON_PAIRS for m in pair]
     missing = set(names) - set(means[R.METHOD].to_list())
     if missing:
         raise ValueError(f"the comparison needs results of methods {', '.join(sorted(missing))}")
     wide = means.filter(pl.col(R.METHOD).is_in(names)).pivot(on=R.METHOD, index=list(by) or None,
-                                                             values="mean_p_true_1_100")
+                                                             values="mean_p_true_steps")
     if not by:
         wide = wide.select(names)
     out = wide.select(
@@ -99,14 +129,14 @@ def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
         (pl.col("learned") - pl.col("trajectory")).alias("gap_methods"),
         (pl.col("exact") - pl.col("exact-blind")).alias("gap_limits"),
     )
-    bands = _ratio_bands(frame, by)
+    bands = _ratio_bands(frame, by, last)
     return out.join(bands, on=list(by)) if by else pl.concat([out, bands], how="horizontal")
 
 
-def _ratio_bands(frame, by: Sequence[str]) -> pl.DataFrame:
+def _ratio_bands(frame, by: Sequence[str], last: int) -> pl.DataFrame:
     """``{m}/{limit}_lo`` and ``_hi`` of every comparison pair: the 95 % interval of :func:`ratio_interval` over the
-    recordings both methods replayed (each recording's mean P(true θ) over steps 1..100, strata its true θ)."""
-    per = (at_steps(frame, range(1, 101)).filter(pl.col(R.P_TRUE).is_not_null())
+    recordings both methods replayed (each recording's mean P(true θ) over steps 1..``last``, strata its true θ)."""
+    per = (at_steps(frame, range(1, last + 1)).filter(pl.col(R.P_TRUE).is_not_null())
            .group_by(*by, R.METHOD, R.RECORDING).agg(pl.col(R.P_TRUE).mean().alias("_score"),
                                                       pl.col(R.THETA_TRUE).first().alias("_theta"))
            .pipe(R.collect))
@@ -156,9 +186,10 @@ def ratio_interval(numer: np.ndarray, denom: np.ndarray, strata: np.ndarray | No
     return float(numer.sum() / denom.sum()), float(lo), float(hi)
 
 
-def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Per uncertain cell, the mean marginal probability of its true option at each step: Fig. 3.
-    Long format: ``cell``, ``mean_p_true_option``."""
+def cell_true_by_step(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Per uncertain cell, the mean marginal probability of its true option at each step (default 0..
+    :func:`span`): Fig. 3. Long format: ``cell``, ``mean_p_true_option``."""
+    steps = range(span(frame) + 1) if steps is None else steps
     lf = at_steps(frame, steps)
     cells = [c for c in lf.collect_schema().names() if c.startswith("cell") and c.endswith("_p_true")]
     return (lf.select(*by, R.STEP, *cells)
@@ -169,16 +200,19 @@ def cell_true_by_step(frame, steps: Sequence[int] = range(101), by: Sequence[str
             .sort(*by, "cell", R.STEP).pipe(R.collect))
 
 
-def map_accuracy(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Fraction of recordings whose MAP θ is the true θ at each of ``steps``."""
+def map_accuracy(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """Fraction of recordings whose MAP θ is the true θ at each of ``steps`` (default :func:`headline_steps`)."""
+    steps = headline_steps(span(frame)) if steps is None else steps
     return (at_steps(frame, steps).filter(pl.col(R.THETA_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg((pl.col(R.THETA_MAP) == pl.col(R.THETA_TRUE)).mean().alias("map_accuracy"))
             .sort(*by, R.STEP).pipe(R.collect))
 
 
-def calibration(frame, steps: Sequence[int] = HEADLINE_STEPS, by: Sequence[str] = (R.METHOD,),
+def calibration(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,),
                 eps: float = 1e-12) -> pl.DataFrame:
-    """Brier score Σθ (P(θ) − [θ = true])² and log loss −log P(true θ) (floored at ``eps``), means."""
+    """Brier score Σθ (P(θ) − [θ = true])² and log loss −log P(true θ) (floored at ``eps``), means, at each of
+    ``steps`` (default :func:`headline_steps`)."""
+    steps = headline_steps(span(frame)) if steps is None else steps
     brier = (pl.col(R.POSTERIOR) * pl.col(R.POSTERIOR)).arr.sum() - 2 * pl.col(R.P_TRUE) + 1
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by, R.STEP)

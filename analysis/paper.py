@@ -86,12 +86,12 @@ class _Stages:
         return pl.concat([r["frame"] for r in done if r["frame"] is not None], how="diagonal_relaxed")
 
 
-def headline_sentence(row: dict) -> str:
-    """One line of the paper's comparison from a row of :func:`analysis.metrics.comparison`."""
+def headline_sentence(row: dict, last: int = 100) -> str:
+    """One line of the paper's comparison from a row of :func:`analysis.metrics.comparison` (over steps 1..``last``)."""
     def ratio(name: str) -> str:  # with its interval over the recordings
         return f"ratio {row[name]:.3f}, 95 % interval {row[name + '_lo']:.3f}-{row[name + '_hi']:.3f}"
 
-    return (f"headline (mean P(true θ), steps 1-100): learned {row['learned']:.3f} vs exact {row['exact']:.3f} "
+    return (f"headline (mean P(true θ), steps 1-{last}): learned {row['learned']:.3f} vs exact {row['exact']:.3f} "
             f"({ratio('learned/exact')}); trajectory {row['trajectory']:.3f} vs exact-blind "
             f"{row['exact-blind']:.3f} ({ratio('trajectory/exact-blind')}); modelling behaviour adds "
             f"{row['gap_methods']:+.3f} (learned − trajectory) of an attainable {row['gap_limits']:+.3f} "
@@ -181,13 +181,14 @@ def _run(exp: PaperExperiment, config: dict, stages: _Stages, progress) -> Path:
     figures["fig3"] = F.fig_cells(M.cell_true_by_step(main), out / "fig3_cells.png")
     for title, body in summary_sections(main):
         sections.append((f"{title}: {len(episodes)} trajectories", body))
-    per_theta = (M.mean_p_true_1_100(main, by=(R.METHOD, R.THETA_TRUE))
-                 .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_1_100")
+    last = M.span(main)
+    per_theta = (M.mean_p_true_over_steps(main, by=(R.METHOD, R.THETA_TRUE))
+                 .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_steps")
                  .select(R.THETA_TRUE, *exp.methods).sort(R.THETA_TRUE))
-    sections.append(("Mean P(true θ) over steps 1-100, per configuration", markdown_table(per_theta)))
+    sections.append((f"Mean P(true θ) over steps 1-{last}, per configuration", markdown_table(per_theta)))
     timings["main"] = time.perf_counter() - t
     if all(m in exp.methods for pair in M.COMPARISON_PAIRS for m in pair):
-        progress(headline_sentence(M.comparison(main).row(0, named=True)))
+        progress(headline_sentence(M.comparison(main).row(0, named=True), last))
 
     # 3. η at inference (Fig. 5), and the simulated human's η against the model's η
     t = time.perf_counter()
@@ -216,7 +217,7 @@ def _run(exp: PaperExperiment, config: dict, stages: _Stages, progress) -> Path:
     grid = M.headline(grid_results, by=(R.METHOD, "human_eta", R.ETA))
     for m in exp.grid_methods:
         figures[f"grid_{m}"] = F.fig_eta_grid(grid.filter(pl.col(R.METHOD) == m), out / f"fig5_eta_grid_{m}.png",
-                                              title=f"{m}: mean P(true θ), steps 1-100")
+                                              title=f"{m}: mean P(true θ), steps 1-{M.span(grid_results)}")
     sections.append(("Simulated human's η × model's η", markdown_table(grid)))
     timings["eta"] = time.perf_counter() - t
 

@@ -25,17 +25,20 @@ def markdown_table(frame: pl.DataFrame, digits: int = 3) -> str:
     return "\n".join([head, rule, *rows])
 
 
-def summary_sections(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int] = M.HEADLINE_STEPS) -> list[tuple[str, str]]:
-    """(title, markdown) sections of the standard tables of a results frame; the paper's comparison
+def summary_sections(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int] | None = None) -> list[tuple[str, str]]:
+    """(title, markdown) sections of the standard tables of a results frame, at ``steps`` (default the paper's
+    up to the scenario's horizon, :func:`analysis.metrics.headline_steps`); the paper's comparison
     (:func:`analysis.metrics.comparison`) first where the frame has its four methods."""
     lf = frame.lazy()
+    last = M.span(lf)
+    steps = M.headline_steps(last) if steps is None else steps
     cells = M.cell_true_by_step(lf, steps)
     wide_cells = (cells.with_columns(pl.format("cell {} @{}", "cell", R.STEP).alias("_c"))
                   .pivot(on="_c", index=R.METHOD, values="mean_p_true_option"))
     methods = set(lf.select(R.METHOD).unique().pipe(R.collect)[R.METHOD].to_list())
     comparison = []
     if all(m in methods for pair in M.COMPARISON_PAIRS for m in pair):
-        comparison = [("The paper's comparison: each method beside its exact limit (mean P(true θ), steps 1-100)",
+        comparison = [(f"The paper's comparison: each method beside its exact limit (mean P(true θ), steps 1-{last})",
                        markdown_table(M.comparison(lf)))]
     return [
         *comparison,

@@ -29,6 +29,7 @@ METHOD = "method"
 ETA = "eta"
 STEP = "step"
 N_STEPS = "n_steps"
+HORIZON = "horizon"
 END_REASON = "end_reason"
 THETA_TRUE = "theta_true"
 P_TRUE = "p_true"
@@ -105,6 +106,7 @@ def traces_to_frame(traces: Sequence, eta: float | None = None, use_actions: boo
         METHOD: [t.method for t in traces],
         END_REASON: [t.episode.end_reason for t in traces],
         N_STEPS: lengths - 1,
+        HORIZON: scenario.horizon,
     }
     per_rec = pl.DataFrame(data).with_row_index("_i")
     frame = pl.DataFrame({

@@ -1,6 +1,6 @@
 """The paper's comparison on any scenario with a trained bank: fresh recordings (a seed the bank never
 saw) through the six methods, each method beside its exact limit. Prints mean P(true θ) at steps
-14/30/50/100 and over steps 1..100, and the comparison row (ratios to the limits, the two gaps).
+14/30/50/100 (those before the horizon, then the horizon) and over steps 1..horizon, and the comparison row (ratios to the limits, the two gaps).
 ``--eta-scales 0.5,1,2`` also replays ``learned`` with its behaviour model's η scaled (the bank's η × s):
 a check of whether the learned π_θ falls short of the planner's by its temperature.
 Usage: python benchmarks/comparison.py --scenario FILE --bank DIR [--agent planner] [--episodes 10] [--seed 31]

@@ -1,8 +1,8 @@
 """Quality of the learned method against the exact filter on recordings the models never saw.
 
 For planner and drqn recordings of a scenario (10 per θ, a seed unused in training), prints the mean
-over steps 1..100 of the average true-θ probability (a finished episode's last posterior carried to
-step 100) for `exact` and `learned` with both likelihoods, and their ratios; the behaviour-blind pair
+over steps 1..horizon of the average true-θ probability (a finished episode's last posterior carried to
+the horizon) for `exact` and `learned` with both likelihoods, and their ratios; the behaviour-blind pair
 `trajectory` / `exact-blind` (and the ablation `trajectory-pi`); and the bank's greedy DRQN / planner
 return ratio per θ. Usage: python benchmarks/learned_quality.py [--bank DIR]
 """

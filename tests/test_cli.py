@@ -32,7 +32,7 @@ def test_demo_records_infers_and_reports(tmp_path, capsys):
     assert (out / "demo.rrd").stat().st_size > 10_000
     text = capsys.readouterr().out
     head = headline(df).row(0, named=True)  # the summary is the library's headline, not a statistic of its own
-    assert f"mean over steps 1-100 {head['mean_p_true_1_100']:.3f}" in text
+    assert f"mean over steps 1-100 {head['mean_p_true_steps']:.3f}" in text
     assert f"@50 {head['p_true@50']:.3f}" in text and "MAP = true θ" in text
     assert (out / "report" / "report.md").exists() and (out / "report" / "fig4_p_true.png").exists()
 

@@ -57,7 +57,7 @@ def test_quick_experiment_comparison_puts_each_method_beside_its_limit(quick_exp
 
     main_results = pl.read_parquet(quick_experiment / "results.parquet")
     row = M.comparison(main_results).row(0, named=True)
-    means = dict(M.mean_p_true_1_100(main_results).iter_rows())
+    means = dict(M.mean_p_true_over_steps(main_results).iter_rows())
     assert abs(row["learned"] - means["learned"]) < 1e-12 and abs(row["exact-blind"] - means["exact-blind"]) < 1e-12
     assert abs(row["trajectory/exact-blind"] - means["trajectory"] / means["exact-blind"]) < 1e-12
     assert row["gap_limits"] > 0.2  # the planner's behaviour carries information the observations alone do not
@@ -74,7 +74,7 @@ def test_sharper_model_eta_identifies_theta_better(quick_experiment):
     table = M.headline(eta, by=(R.METHOD, R.ETA))
     for method, margin in (("exact", 0.2), ("learned", 0.0)):
         t = table.filter(pl.col(R.METHOD) == method)
-        by_eta = dict(zip(t[R.ETA], t["mean_p_true_1_100"]))
+        by_eta = dict(zip(t[R.ETA], t["mean_p_true_steps"]))
         assert by_eta[10.0] > by_eta[0.001] + margin, method
 
 

@@ -128,11 +128,29 @@ def test_comparison_gives_each_ratio_its_interval_over_recordings():
     assert by_eta[R.ETA].to_list() == [1.0] and np.isclose(by_eta["learned/exact_hi"][0], 0.9)
 
 
+def test_statistics_span_the_scenarios_horizon():
+    """Results that say their horizon span steps 0..horizon (Fig. 4 and 3, the headline's steps and its
+    mean): a 200-step maze's steps 101..200 count, a 60-step maze's stop at 60; results written before the
+    ``horizon`` column keep the paper's 100 (or the longest recording, where longer)."""
+    old = results_frame()
+    assert M.span(old) == 100 and M.span(old.with_columns(pl.lit(150).alias(R.N_STEPS))) == 150
+    for horizon, steps in ((200, (14, 30, 50, 100, 200)), (60, (14, 30, 50, 60)), (100, M.HEADLINE_STEPS)):
+        frame = old.with_columns(pl.lit(horizon).alias(R.HORIZON))
+        assert M.span(frame) == horizon and M.headline_steps(horizon) == steps
+        assert M.p_true_by_step(frame)[R.STEP].to_list() == list(range(horizon + 1))
+        assert M.cell_true_by_step(frame)[R.STEP].max() == horizon
+        head = M.headline(frame)
+        assert [c for c in head.columns if c.startswith("p_true@")] == [f"p_true@{k}" for k in steps]
+        mean = (0.8 + 0.9 * (horizon - 1) + 0.6 * horizon) / (2 * horizon)  # r1, r2 carried to the horizon
+        assert np.isclose(head["mean_p_true_steps"][0], mean)
+        assert M.map_accuracy(frame)[R.STEP].to_list() == list(steps)
+
+
 def test_headline_table():
     """p_true at the asked steps, and the mean over steps 1..100 (carried forward)."""
     got = M.headline(results_frame(), steps=(1, 2))
     expected = pl.DataFrame({R.METHOD: ["m"], "p_true@1": [0.7], "p_true@2": [0.75],
-                             "mean_p_true_1_100": [(0.8 + 0.9 * 99 + 0.6 * 100) / 200]})
+                             "mean_p_true_steps": [(0.8 + 0.9 * 99 + 0.6 * 100) / 200]})
     assert_frame_equal(got, expected)
 
 

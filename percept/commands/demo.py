@@ -55,19 +55,16 @@ def run(config: Config) -> int:
                                  rrd=config.out / "demo.rrd")
     infer_cmd.run(infer_cfg)
     frame = pl.read_parquet(infer_cfg.out)
-    # the paper's steps (its maze's horizon is 100), those of a shorter horizon cut at it
-    cut = min(scenario.horizon, max(M.HEADLINE_STEPS))
-    steps = (*[k for k in M.HEADLINE_STEPS if k < cut], cut)
+    steps = M.headline_steps(M.span(frame))  # the paper's steps (its maze's horizon is 100), up to this horizon
     last = steps[-1]
     head = M.headline(frame, steps).row(0, named=True)
-    span = M.at_steps(frame, range(1, last + 1)).select(pl.col(R.P_TRUE).drop_nulls().mean()).collect().item()
     final = M.map_accuracy(frame, steps=(last,)).row(0, named=True)["map_accuracy"]
     print(f"\nsummary (exact filter, {frame[R.RECORDING].n_unique()} planner recordings; an episode that has "
           f"ended counts with its last posterior)")
     length = frame.group_by(R.RECORDING).agg(pl.col(R.N_STEPS).first())[R.N_STEPS].mean()
     print(f"  mean episode length   {length:.1f} steps")
     print("  mean P(true θ)        " + "  ".join(f"@{k} {head[f'p_true@{k}']:.3f}" for k in steps))
-    print(f"  mean over steps 1-{last:<3} {span:.3f}")
+    print(f"  mean over steps 1-{last:<3} {head['mean_p_true_steps']:.3f}")
     print(f"  MAP = true θ @ {last:<6} {final:.1%}")
     report = report_from_results(infer_cfg.out, config.out / "report")
     print(f"  report                {report} (figures beside it)")
