@@ -151,9 +151,12 @@ def read_model_files(folder: Path | str, weights_name: str, meta_name: str, scen
         if not isinstance(meta[key], str) or not re.fullmatch(r"[0-9a-f]{64}", meta[key]):
             raise BankError(f"{meta_path}: field {key!r} is not a sha256 (64 lowercase hex digits)")
     if meta["scenario_sha256"] != scenario.sha256:
+        same_name = meta.get("scenario_name") == scenario.name
         raise BankError(f"{meta_path}: field 'scenario_sha256' is {meta['scenario_sha256'][:12]}… (scenario "
-                        f"{meta.get('scenario_name')!r}), but the recordings' scenario {scenario.name!r} is "
-                        f"{scenario.sha256[:12]}…: trained for another scenario; retrain with `percept train`")
+                        f"{meta.get('scenario_name')!r}), but the scenario it is asked to serve, {scenario.name!r} "
+                        f"from {scenario.origin}, is {scenario.sha256[:12]}…: trained for another scenario"
+                        + (" of the same name (the file was edited after training, or another file has that name)" if same_name else "")
+                        + "; retrain with `percept train`")
     try:
         data = read_bytes(weights)
     except FileNotFoundError:

@@ -23,8 +23,8 @@ class ReplayError(ValueError):
 
 
 def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None, scenarios: dict | None = None):
-    """Read ``paths`` and check their observations (:func:`inference.engine.check_observations`);
-    an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
+    """Read ``paths`` and check their observations (:func:`inference.engine.check_observations`) and that
+    their scenario has an uncertain cell; an unreadable file (or, with ``strict``, a damaged one) is a RecordingError
     when ``strict``, else it is passed to ``on_skip(path, message)`` and left out. A damaged file read
     up to its damage is kept and also reported; so is one cut off before its end message (a killed recorder:
     readable by design, so kept even with ``strict``). Episodes of one scenario share one
@@ -39,6 +39,10 @@ def read_all(paths, strict: bool = False, quiet: bool = False, on_skip=None, sce
             ep = read(p)
             ep = replace(ep, scenario=scenarios.setdefault(ep.scenario.sha256, ep.scenario))
             check_observations(ep)
+            try:  # one configuration: nothing to infer, and no method can be built for it
+                check_has_cells(ep.scenario)
+            except ValueError as e:
+                raise RecordingError(str(e)) from None
         except RecordingError as e:
             if strict:
                 raise

@@ -81,7 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(module.run(config) or 0)
     except KeyboardInterrupt:
-        print(f"percept {ns.command}: interrupted", file=sys.stderr)
+        hint = getattr(module, "INTERRUPTED", "")  # what the command kept, and how to go on
+        print(f"percept {ns.command}: interrupted" + (f"; {hint}" if hint else ""), file=sys.stderr)
         return 130
     except (CommandError, RecordingError, ScenarioError) as e:
         print(f"percept {ns.command}: error: {e}", file=sys.stderr)

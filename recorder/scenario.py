@@ -206,9 +206,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 
 def decode_text(data: bytes, origin: str) -> str:
-    """``data`` as UTF-8 text, or a :class:`ScenarioError` naming ``origin`` and the first bad byte."""
+    """``data`` as UTF-8 text (a leading byte-order mark, as Notepad writes, dropped: TOML would refuse it
+    at line 1, column 1), or a :class:`ScenarioError` naming ``origin`` and the first bad byte."""
     try:
-        return data.decode("utf-8")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         raise ScenarioError(f"{origin}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}); "
                             f"save the file as UTF-8") from None

@@ -43,3 +43,20 @@ def test_infer_rejects_a_file_that_is_not_a_recording(tmp_path, capsys):
     bad.write_text("not mcap")
     assert main(["infer", str(bad), "--out", str(tmp_path / "r.parquet")]) == 2
     assert f"{bad}: not an MCAP file" in capsys.readouterr().err
+
+
+def test_an_interrupted_train_says_how_to_go_on(tmp_path, capsys, monkeypatch):
+    """Ctrl-C (or SIGTERM) during `percept train` exits 130 and says that --resume continues from the
+    checkpoint; a command that keeps nothing says only "interrupted"."""
+    import percept.commands.report as report_cmd
+    import percept.commands.train as train_cmd
+
+    def stop(config):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_cmd, "run", stop)
+    monkeypatch.setattr(report_cmd, "run", stop)
+    assert main(["train", "--scenario", "rescue", "--out", str(tmp_path / "bank")]) == 130
+    assert "percept train: interrupted; the same command with --resume continues" in capsys.readouterr().err
+    assert main(["report", str(tmp_path / "r.parquet"), "--out", str(tmp_path / "rep")]) == 130
+    assert capsys.readouterr().err.strip() == "percept report: interrupted"

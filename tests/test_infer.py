@@ -285,6 +285,27 @@ eta = 1000.0
 """
 
 
+def test_a_recording_of_a_maze_without_uncertain_cells_is_skipped_and_named(tmp_path, capsys):
+    """A maze with no uncertain cell records (one configuration), but has no posterior to infer: `percept infer`
+    names that file and replays the others beside it (``--strict`` stops there), instead of refusing them all."""
+    one = tmp_path / "one.toml"
+    one.write_text('name = "one"\ngrid = """\n#####\n#S.H#\n#####\n"""\n')
+    path = tmp_path / "sharp.toml"
+    path.write_text(SHARP)
+    for scenario, folder in ((one, "one"), (path, "two")):
+        assert main(["record", "--scenario", str(scenario), "--agent", "planner", "--episodes", "1", "--seed", "3",
+                     "--out", str(tmp_path / folder)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "r.parquet"
+    assert main(["infer", str(tmp_path / "two"), str(tmp_path / "one"), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "(1 skipped)" in captured.out and "has no uncertain cell" in captured.err
+    assert str(next((tmp_path / "one").glob("*.mcap"))) in captured.err
+    assert pl.read_parquet(out)[R.SCENARIO].unique().to_list() == ["sharp"]
+    assert main(["infer", str(tmp_path / "two"), str(tmp_path / "one"), "--strict", "--out", str(out)]) == 2
+    assert "has no uncertain cell" in capsys.readouterr().err
+
+
 def test_a_recording_no_theta_explains_is_skipped_and_named(tmp_path, capsys):
     """With deterministic moves and readings and a person at η = 1000, a random walker's moves are ones the
     behaviour model never makes: `percept infer` leaves that recording out with a warning that names the file

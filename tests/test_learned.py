@@ -3,6 +3,7 @@
 import json
 import shutil
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -434,9 +435,10 @@ def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
 
 
 def test_bank_for_another_scenario_is_an_error(tiny_bank):
-    """A bank trained on one scenario refuses another, naming bank.json and the scenario_sha256 field."""
+    """A bank trained on one scenario refuses another, naming bank.json, the scenario_sha256 field and the
+    other scenario's file, and saying so where the two share a name (a user's file named like a shipped one)."""
     other = parse_scenario(TINY.replace("injury = 5.0", "injury = 6.0"), origin="other.toml")
-    with pytest.raises(BankError, match=r"bank\.json: field 'scenario_sha256'"):
+    with pytest.raises(BankError, match=r"bank\.json: field 'scenario_sha256'.* 'tiny' from other\.toml, .*same name"):
         load_bank(tiny_bank, other)
     with pytest.raises(BankError, match="scenario_sha256"):
         make_method("learned", other, bank=tiny_bank)
@@ -806,6 +808,23 @@ def test_train_command_names_the_configurations_the_planner_cannot_finish(tmp_pa
     assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick",
                  "--set", "predictor.steps=5", "blind.steps=5"]) == 0
     text = capsys.readouterr().out
-    assert "1 configuration(s) in which the planner itself never reached the exit" in text and "θ 1" in text
+    assert "1 configuration(s) in which the planner itself never finished (every injury rescued and back at S)" in text
+    assert "θ 1" in text and "η 10" in text
     done = json.loads((out / META_FILE).read_text())["metrics"]["planner_terminated_per_theta"]
     assert done[1] == 0 and done[0] > 0.5
+
+
+def test_train_summary_names_twenty_configurations_then_points_to_the_bank(rescue, tmp_path, capsys):
+    """Where more than 20 θ fall short (or never finish under the planner), the summary names the first 20
+    and points to bank.json for the rest, instead of one line of every θ's cells (56,540 characters at 1152 θ)."""
+    from inference.training import preset
+    from percept.commands.train import Job, _summary
+
+    meta = json.loads((Path(__file__).parents[1] / "inference" / "banks" / "rescue" / META_FILE).read_text())
+    meta["metrics"] |= {"short_thetas": list(range(25)), "planner_terminated_per_theta": [0.0] * 30 + [1.0] * 2}
+    (tmp_path / META_FILE).write_text(json.dumps(meta))
+    _summary(Job(rescue, tmp_path, preset("full")), tmp_path, "full")
+    stuck, short = capsys.readouterr().out.splitlines()[1:]
+    assert stuck.startswith("30 configuration(s)") and "θ 19 … (all in" in stuck and "θ 20" not in stuck
+    assert short.startswith("25 configuration(s)") and "θ 19 (" in short and "θ 20 (" not in short
+    assert short.endswith("metrics.short_thetas)") and len(short) < 2000

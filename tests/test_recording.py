@@ -119,6 +119,7 @@ def test_ctrl_c_finishes_every_file_cleanly(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
+    assert "interrupted; every episode begun is kept in --out up to its last step" in err  # what was kept
     files = sorted(out.glob("*.mcap"))
     assert len(files) == 4
     for f in files:

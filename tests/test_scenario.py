@@ -128,6 +128,15 @@ def test_non_utf8_scenario_file_is_a_clear_error(tmp_path):
         load_scenario(p)
 
 
+def test_scenario_file_with_a_byte_order_mark_loads(tmp_path):
+    """A file saved by Notepad starts with a UTF-8 byte-order mark: it loads as the same scenario (its hash
+    too), not as "not valid TOML at line 1, column 1"."""
+    plain, marked = tmp_path / "plain.toml", tmp_path / "marked.toml"
+    plain.write_text(BASE, encoding="utf-8")
+    marked.write_bytes(BASE.encode("utf-8-sig"))
+    assert load_scenario(marked).sha256 == load_scenario(plain).sha256
+
+
 def test_unreachable_injury_warns_naming_the_cell():
     """A configuration that walls the injury off from the start gives a warning naming the cell."""
     from recorder import ScenarioWarning

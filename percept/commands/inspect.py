@@ -29,7 +29,8 @@ def describe(episode) -> str:
     lines = [
         f"{episode.path}",
         f"  scenario     {s.name}  sha256 {s.sha256[:16]}…  {s.shape[0]}x{s.shape[1]} grid, "
-        f"{len(s.cells)} uncertain cells, {s.n_theta} configurations",
+        f"{len(s.cells)} uncertain cell{'' if len(s.cells) == 1 else 's'}, {s.n_theta} configuration"
+        f"{'' if s.n_theta == 1 else 's'}",
         f"  agent        {episode.agent}  η {m.get('eta', '?')}  seed {m.get('seed', '?')}"
         + (f"  episode {m['episode']}" if "episode" in m else "")
         + (f"  participant {m['participant']}" if "participant" in m else ""),
@@ -42,7 +43,7 @@ def describe(episode) -> str:
         lines.append(f"    {topic:<24} {episode.channel_counts[topic]:>6} messages")
     if episode.ground_truth is not None:
         gt = episode.ground_truth
-        cells = ", ".join(f"{k}={v}" for k, v in sorted(gt.cells.items()))
+        cells = ", ".join(f"{k}={v}" for k, v in sorted(gt.cells.items())) or "no uncertain cell"
         total = f"  return {gt.rewards.sum():.2f}" if gt.rewards is not None else ""
         lines.append(f"  true θ       {gt.theta}  ({cells}){total}")
     else:

@@ -8,6 +8,9 @@ from pathlib import Path
 from .._io import ExecutorOptions
 
 HELP = "record simulated sessions to MCAP files"
+INTERRUPTED = ("every episode begun is kept in --out up to its last step; those cut short end with end_reason "
+               "'interrupted' (`percept inspect FILE` shows it)")
+"""what :mod:`percept.cli` adds to "interrupted" (Ctrl-C, SIGTERM, a closed terminal)"""
 
 
 @dataclass(frozen=True)

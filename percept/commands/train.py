@@ -20,6 +20,8 @@ if TYPE_CHECKING:
     from recorder import Scenario
 
 HELP = "train the learned method's model bank (the DRQN and LSTM predictors of every configuration)"
+INTERRUPTED = "the same command with --resume continues from the last checkpoint in --out"
+"""what :mod:`percept.cli` adds to "interrupted" (Ctrl-C, SIGTERM, a closed terminal)"""
 
 
 @dataclass(frozen=True)
@@ -179,6 +181,10 @@ def _refuse_existing(out: Path, allowed: bool, error) -> None:
                         f"--overwrite starts anew")
 
 
+SHOWN = 20
+"""configurations a summary line names before it points to bank.json for the rest"""
+
+
 def _summary(job: Job, out: Path, preset: str) -> None:
     import json
 
@@ -197,15 +203,18 @@ def _summary(job: Job, out: Path, preset: str) -> None:
           f"{metrics['greedy_return_ratio_min']:.2f}, mean {metrics['greedy_return_ratio_mean']:.2f}")
     stuck = [t for t, done in enumerate(metrics.get("planner_terminated_per_theta", [])) if done == 0]
     if stuck:
-        print(f"{len(stuck)} configuration(s) in which the planner itself never reached the exit in the evaluation "
-              f"episodes (an exit walled off, or out of reach in the horizon), so their ratio compares two policies "
-              f"that cannot finish: " + ", ".join(f"θ {t}" for t in stuck[:20]) + (" …" if len(stuck) > 20 else ""))
+        print(f"{len(stuck)} configuration(s) in which the planner itself never finished (every injury rescued and "
+              f"back at S) in the evaluation episodes: an injury out of reach, a horizon too short for the way "
+              f"there and back, or a person too random at η {meta['eta']:g} to make it; so their ratio compares two "
+              f"policies that do not finish: " + ", ".join(f"θ {t}" for t in stuck[:SHOWN])
+              + (f" … (all in {out / META_FILE}: metrics.planner_terminated_per_theta)" if len(stuck) > SHOWN else ""))
     short = metrics["short_thetas"]
     if short:
-        labels = [", ".join(f"{k}={v}" for k, v in scenario.theta_cells(t).items()) for t in short]
+        labels = [", ".join(f"{k}={v}" for k, v in scenario.theta_cells(t).items()) for t in short[:SHOWN]]
         print(f"{len(short)} configuration(s) whose greedy DRQN stays below {train_config.drqn.min_return_ratio:g} of "
               f"the planner's return after the extra training: "
-              + "; ".join(f"θ {t} ({lab})" for t, lab in zip(short, labels, strict=True)))
+              + "; ".join(f"θ {t} ({lab})" for t, lab in zip(short, labels))
+              + (f"; … (all in {out / META_FILE}: metrics.short_thetas)" if len(short) > SHOWN else ""))
 
 
 def _train(config: Config, jobs: list[Job]) -> list[Path]:
