@@ -220,13 +220,15 @@ def run_batch(
     prior: np.ndarray | None = None,
     use_actions: bool = False,
     block_size: int = 32,
+    progress=None,
 ) -> list[Trace]:
     """Replay ``episodes`` through ``method`` together, vectorised over recordings, configurations and
     actions. Recordings are ordered by length and replayed in blocks of ``block_size`` (a block's
     arrays stay in cache), or of the method's ``max_block`` where it has one and that is smaller; within
     a block the recordings still running form a prefix. ``use_actions``
-    conditions on recorded actions where a recording has them. Returns one :class:`Trace` per episode,
-    in input order."""
+    conditions on recorded actions where a recording has them. ``progress(k)``, where given, is called
+    after each block with its k recordings (a bar that moves during a long batch, e.g. 512 θ). Returns one
+    :class:`Trace` per episode, in input order."""
     scenario = method.scenario
     for ep in episodes:
         if ep.scenario.sha256 != scenario.sha256:
@@ -248,6 +250,8 @@ def run_batch(
         rows = order[lo: lo + block_size]
         for i, trace in zip(rows, _run_sorted(method, [episodes[i] for i in rows], log_prior, use_actions, cells)):
             traces[i] = trace
+        if progress is not None:
+            progress(len(rows))
     return traces  # type: ignore[return-value]
 
 

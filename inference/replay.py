@@ -125,8 +125,9 @@ class _Replayer:
             out.setdefault((ep.scenario.sha256, ep_eta), []).append(ep)
         return out
 
-    def replay(self, key: tuple, eps, batch_size: int, on_chunk=None):
-        """Frames and traces of one group, in chunks of ``batch_size`` recordings."""
+    def replay(self, key: tuple, eps, batch_size: int, on_chunk=None, progress=None):
+        """Frames and traces of one group, in chunks of ``batch_size`` recordings (``progress``: see
+        :func:`inference.engine.run_batch`)."""
         from analysis.results import traces_to_frame
 
         if key not in self._methods:
@@ -142,7 +143,8 @@ class _Replayer:
         frames, traces = [], []
         for lo in range(0, len(eps), batch_size):
             chunk = eps[lo: lo + batch_size]
-            blind = run_batch(m, [ep.without_ground_truth() for ep in chunk], prior=weights, use_actions=self.use_actions)
+            blind = run_batch(m, [ep.without_ground_truth() for ep in chunk], prior=weights, use_actions=self.use_actions,
+                              progress=progress)
             out = [replace(tr, episode=ep) for tr, ep in zip(blind, chunk)]  # ground truth back, for scoring only
             traces.extend(out)
             frames.append(traces_to_frame(out, eta=key[1], use_actions=self.use_actions, provenance=provenance))
@@ -181,19 +183,20 @@ def infer_episodes(episodes, method: str, eta: float | None = None, use_actions:
     return (pl.concat(frames, how="diagonal_relaxed") if frames else None), traces
 
 
-def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int, strict: bool, on_skip):
+def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int, strict: bool, on_skip,
+                    progress=None):
     """``replayer.replay`` of one group; where a recording is impossible under the method (every θ rules a step
     out) and not ``strict``, the group again one recording at a time, each such recording passed to
     ``on_skip(path, message)`` and left out, so one recording does not cost the others their results."""
     try:
-        return replayer.replay(key, eps, block_size)
+        return replayer.replay(key, eps, block_size, progress=progress)
     except ImpossibleRecording:
         if strict:
             raise
     frames, traces = [], []
     for ep in eps:
         try:
-            f, t = replayer.replay(key, [ep], block_size)
+            f, t = replayer.replay(key, [ep], block_size, progress=progress)
         except ImpossibleRecording as e:
             if on_skip is not None:
                 on_skip(ep.path, f"skipped {e}")
@@ -216,16 +219,24 @@ def iter_replay(paths, method: str, eta: float | None = None, use_actions: bool 
     replayer = _Replayer(method, eta, use_actions, prior, method_options)
     paths, scenarios = list(paths), {}
     with tqdm(total=len(paths), desc=f"infer {method}", unit="file", disable=quiet) as bar:
+        done = 0  # files of this block the bar has counted: it moves with run_batch's blocks of recordings
+
+        def advance(k: int) -> None:
+            nonlocal done
+            k = min(k, len(block) - done)  # a group replayed again one recording at a time counts once
+            done += k
+            bar.update(k)
+
         for lo in range(0, len(paths), max(1, block_size)):
-            block = paths[lo: lo + block_size]
+            block, done = paths[lo: lo + block_size], 0
             episodes = read_all(block, strict, quiet=True, on_skip=on_skip, scenarios=scenarios)
             if episodes:
                 check_replay_size(episodes)
                 frames, traces = [], []
                 for key, eps in replayer.groups(episodes).items():
-                    f, t = _replay_or_skip(replayer, key, eps, block_size, strict, on_skip)
+                    f, t = _replay_or_skip(replayer, key, eps, block_size, strict, on_skip, advance)
                     frames.extend(f)
                     traces.extend(t)
                 if frames:
                     yield pl.concat(frames, how="diagonal_relaxed"), traces
-            bar.update(len(block))
+            bar.update(len(block) - done)  # the files skipped, and any the replay did not count

@@ -490,3 +490,25 @@ def test_infer_connect_to_no_viewer_is_refused_before_the_replay(tmp_path, rescu
     err = capsys.readouterr().err
     assert f"--connect {url}: no rerun viewer is listening at 127.0.0.1:{port}" in err
     assert not out.exists() and not rrd.exists()
+
+
+def test_the_bar_moves_with_each_block_of_recordings(rescue, rescue_recordings, monkeypatch):
+    """`percept infer`'s bar counts files as run_batch finishes each block of recordings, not only once per
+    block of 512 files (at 512 θ a block of files runs for minutes): 32 recordings in blocks of 10 move it
+    10, 10, 10, 2, and the total is the number of files."""
+    import tqdm
+
+    from inference.replay import iter_replay
+
+    steps = []
+
+    class Bar(tqdm.tqdm):
+        def update(self, n=1):
+            steps.append(n)
+            return super().update(n)
+
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    monkeypatch.setattr(ExactMethod, "max_block", 10, raising=False)
+    frames = list(iter_replay(rescue_recordings, "exact", quiet=True))
+    assert sum(len(t) for _, t in frames) == 32
+    assert [n for n in steps if n] == [10, 10, 10, 2]
