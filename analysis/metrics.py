@@ -44,13 +44,26 @@ def span(frame: pl.DataFrame | pl.LazyFrame) -> int:
     """The last step the statistics of ``frame`` span: its scenario's horizon (column ``horizon``; the longest
     where several are pooled), or where the results predate that column, :data:`PAPER_SPAN` or the longest
     recording's steps, whichever is more. A recording that ended sooner counts with its last posterior."""
+    horizon, longest = _extent(frame)
+    return horizon if horizon is not None else max(PAPER_SPAN, longest)
+
+
+def _extent(frame) -> tuple[int | None, int]:
+    """(the largest ``horizon`` of ``frame``, None where no row has one; the longest recording's steps)."""
     lf = _lazy(frame)
-    names = lf.collect_schema().names()
-    col = R.HORIZON if R.HORIZON in names else R.N_STEPS
-    longest = lf.select(pl.col(col).max()).pipe(R.collect).item()
-    if longest is None:
-        return PAPER_SPAN
-    return int(longest) if col == R.HORIZON else max(PAPER_SPAN, int(longest))
+    has = R.HORIZON in lf.collect_schema().names()
+    row = lf.select(pl.col(R.HORIZON).max() if has else pl.lit(None, dtype=pl.Int64).alias(R.HORIZON),
+                    pl.col(R.N_STEPS).max()).pipe(R.collect).row(0)
+    return (None if row[0] is None else int(row[0])), int(row[1] or 0)
+
+
+def series_steps(frame) -> range:
+    """The steps of a per-step series (Fig. 4, Fig. 3): 0.. :func:`span`, but no further than the longest
+    recording where that is past the paper's 100 (every curve is flat after it: a horizon of 10^6 would
+    otherwise build recordings × 10^6 rows for a flat line)."""
+    horizon, longest = _extent(frame)
+    last = horizon if horizon is not None else max(PAPER_SPAN, longest)
+    return range(min(last, max(longest, PAPER_SPAN)) + 1)
 
 
 def headline_steps(last: int) -> tuple[int, ...]:
@@ -72,9 +85,9 @@ def _mean_band(col: str, name: str) -> list[pl.Expr]:
 
 
 def p_true_by_step(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Mean P(true θ) at each step (default 0.. :func:`span`) with a 95 % Wilson score band (see
+    """Mean P(true θ) at each step (default :func:`series_steps`) with a 95 % Wilson score band (see
     :func:`_mean_band`): Fig. 4."""
-    steps = range(span(frame) + 1) if steps is None else steps
+    steps = series_steps(frame) if steps is None else steps
     return (at_steps(frame, steps).filter(pl.col(R.P_TRUE).is_not_null())
             .group_by(*by, R.STEP).agg(*_mean_band(R.P_TRUE, "mean_p_true")).sort(*by, R.STEP).pipe(R.collect))
 
@@ -97,9 +110,32 @@ def headline(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.M
 def mean_p_true_over_steps(frame, by: Sequence[str] = (R.METHOD,), last: int | None = None) -> pl.DataFrame:
     """Mean P(true θ) over steps 1..``last`` (default :func:`span`: the horizon) per group (column
     ``mean_p_true_steps``): the headline's summary figure."""
-    last = span(frame) if last is None else last
-    return (at_steps(frame, range(1, last + 1)).filter(pl.col(R.P_TRUE).is_not_null())
-            .group_by(*by).agg(pl.col(R.P_TRUE).mean().alias("mean_p_true_steps")).sort(*by).pipe(R.collect))
+    return (_trace_means(frame, by, span(frame) if last is None else last)
+            .group_by(*by).agg(pl.col("_score").mean().alias("mean_p_true_steps")).sort(*by).pipe(R.collect))
+
+
+def mean_p_true_1_100(frame, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
+    """The paper's own figure whatever the horizon: mean P(true θ) over steps 1..100 per group (column
+    ``mean_p_true_1_100``, as before the statistics spanned the horizon)."""
+    return mean_p_true_over_steps(frame, by, last=PAPER_SPAN).rename({"mean_p_true_steps": "mean_p_true_1_100"})
+
+
+def _trace_means(frame, by: Sequence[str], last: int) -> pl.LazyFrame:
+    """Each trace's mean P(true θ) over steps 1..``last`` (column ``_score``, with ``by``, the recording and its
+    true θ), its last recorded value carried to ``last``, from its recorded rows alone (no row per step to
+    ``last``); traces without ground truth left out. The same as the mean over :func:`at_steps` of 1..last."""
+    lf = _lazy(frame)
+    key = [c for c in dict.fromkeys((*TRACE_KEY, *by)) if c in lf.collect_schema().names()]
+    end = pl.min_horizontal(pl.col(R.N_STEPS), pl.lit(last))
+    counted = (pl.col(R.STEP) >= 1) & (pl.col(R.STEP) <= last)
+    inside = lf.filter(counted | (pl.col(R.STEP) == end))  # the end row too: a recording of no step counts its step 0
+    return (inside.group_by(key).agg(pl.col(R.P_TRUE).filter(counted).sum().alias("_sum"),
+                                     pl.col(R.P_TRUE).filter(pl.col(R.STEP) == end).first().alias("_end"),
+                                     pl.col(R.P_TRUE).is_not_null().all().alias("_truth"),
+                                     end.first().alias("_n"),
+                                     *([] if R.THETA_TRUE in key else [pl.col(R.THETA_TRUE).first()]))
+            .filter(pl.col("_truth"))
+            .with_columns(((pl.col("_sum") + (last - pl.col("_n")) * pl.col("_end")) / last).alias("_score")))
 
 
 # the paper's comparison: each method beside the exact filter that has the same information
@@ -136,10 +172,8 @@ def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
 def _ratio_bands(frame, by: Sequence[str], last: int) -> pl.DataFrame:
     """``{m}/{limit}_lo`` and ``_hi`` of every comparison pair: the 95 % interval of :func:`ratio_interval` over the
     recordings both methods replayed (each recording's mean P(true θ) over steps 1..``last``, strata its true θ)."""
-    per = (at_steps(frame, range(1, last + 1)).filter(pl.col(R.P_TRUE).is_not_null())
-           .group_by(*by, R.METHOD, R.RECORDING).agg(pl.col(R.P_TRUE).mean().alias("_score"),
-                                                      pl.col(R.THETA_TRUE).first().alias("_theta"))
-           .pipe(R.collect))
+    per = (_trace_means(frame, (*by, R.METHOD), last).rename({R.THETA_TRUE: "_theta"})
+           .select(*by, R.METHOD, R.RECORDING, "_score", "_theta").pipe(R.collect))
     rows = []
     for key, group in (per.group_by(list(by), maintain_order=True) if by else [((), per)]):
         row = dict(zip(by, key))
@@ -187,9 +221,9 @@ def ratio_interval(numer: np.ndarray, denom: np.ndarray, strata: np.ndarray | No
 
 
 def cell_true_by_step(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """Per uncertain cell, the mean marginal probability of its true option at each step (default 0..
-    :func:`span`): Fig. 3. Long format: ``cell``, ``mean_p_true_option``."""
-    steps = range(span(frame) + 1) if steps is None else steps
+    """Per uncertain cell, the mean marginal probability of its true option at each step (default
+    :func:`series_steps`): Fig. 3. Long format: ``cell``, ``mean_p_true_option``."""
+    steps = series_steps(frame) if steps is None else steps
     lf = at_steps(frame, steps)
     cells = [c for c in lf.collect_schema().names() if c.startswith("cell") and c.endswith("_p_true")]
     return (lf.select(*by, R.STEP, *cells)

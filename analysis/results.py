@@ -178,8 +178,8 @@ def fill_to_horizon(frame: pl.DataFrame | pl.LazyFrame, horizon: int) -> pl.Data
         raise ValueError(f"horizon must be a non-negative integer, got {horizon!r}")
     lf = frame.lazy()
     names = lf.collect_schema().names()
-    if ENDED in names:  # the copies of an earlier fill go; the recorded rows are filled again
-        lf = lf.filter(~pl.col(ENDED)).drop(ENDED)
+    if ENDED in names:  # the copies of an earlier fill go; the recorded rows are filled again (null: a file unfilled)
+        lf = lf.filter(~pl.col(ENDED).fill_null(False)).drop(ENDED)
     key = [c for c in TRACE_COLUMNS if c in names]
     steps = pl.LazyFrame({"_s": list(range(int(horizon) + 1))}, schema={"_s": pl.Int64})
     tail = (lf.filter(pl.col(STEP) == pl.col(N_STEPS)).join(steps, how="cross")
@@ -307,8 +307,9 @@ def collect(query: pl.LazyFrame) -> pl.DataFrame:
 def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
     """Lazily scan results: a parquet file, a folder of them (searched recursively), a glob, or a list
     of any of these. Folders and globs are scanned with hive partitioning on, as polars and duckdb do:
-    a file under ``method=exact/agent=planner/`` gets those columns. Within one source the schema is
-    the first file's (missing columns null, extra ones dropped); several sources are concatenated
+    a file under ``method=exact/agent=planner/`` gets those columns. Within one source the columns are
+    those of all its files (a column a file lacks is null there: a file written before ``horizon`` beside
+    one written after), typed as the first file that has them; several sources are concatenated
     diagonally (each keeps its columns)."""
     sources = [source] if isinstance(source, (str, Path)) else list(source)
     scans: list[pl.LazyFrame] = []
@@ -319,18 +320,29 @@ def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
                 continue
             # the parquet files only: a results folder often holds figures, reports and .rrd files beside them
             scans.append(pl.scan_parquet(str(p / "**" / "*.parquet"), hive_partitioning=True, missing_columns="insert",
-                                         extra_columns="ignore"))
+                                         extra_columns="ignore", schema=_union_schema(sorted(p.rglob("*.parquet")))))
         elif p.is_file():
             scans.append(pl.scan_parquet(p, missing_columns="insert", extra_columns="ignore"))
         elif any(ch in str(s) for ch in "*?["):
             if not _glob_matches(str(s)):
                 continue
-            scans.append(pl.scan_parquet(str(s), hive_partitioning=True, missing_columns="insert", extra_columns="ignore"))
+            scans.append(pl.scan_parquet(str(s), hive_partitioning=True, missing_columns="insert", extra_columns="ignore",
+                                         schema=_union_schema(_glob_files(str(s)))))
         else:
             raise FileNotFoundError(f"{s}: no such results file or folder")
     if not scans:
         raise FileNotFoundError(f"no parquet results in {', '.join(map(str, sources))}")
     return scans[0] if len(scans) == 1 else pl.concat(scans, how="diagonal_relaxed")
+
+
+def _union_schema(files: Sequence[Path]) -> pl.Schema:
+    """The columns of every file in ``files`` (each typed as the first file that has it; hive partition columns
+    come from the paths, not from here), read from the parquet footers alone."""
+    columns: dict = {}
+    for f in files:
+        for name, dtype in pl.read_parquet_schema(f).items():
+            columns.setdefault(name, dtype)
+    return pl.Schema(columns)
 
 
 def results_files(source: str | Path | Sequence[str | Path]) -> list[Path]:
@@ -364,6 +376,12 @@ def provenance_table(source: str | Path | Sequence[str | Path]) -> pl.DataFrame:
     schema = {"file": pl.String, "version": pl.String, "command": pl.String, METHOD: pl.String, ETA: pl.Float64,
               LIKELIHOOD: pl.String, BANK_SHA: pl.String, "recordings": pl.Int64}
     return pl.DataFrame(rows, schema=schema)
+
+
+def _glob_files(pattern: str) -> list[Path]:
+    import glob
+
+    return sorted(Path(f) for f in glob.glob(pattern, recursive=True) if Path(f).is_file())
 
 
 def _glob_matches(pattern: str) -> bool:

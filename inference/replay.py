@@ -188,15 +188,28 @@ def _replay_or_skip(replayer: _Replayer, key: tuple, eps: list, block_size: int,
     """``replayer.replay`` of one group; where a recording is impossible under the method (every θ rules a step
     out) and not ``strict``, the group again one recording at a time, each such recording passed to
     ``on_skip(path, message)`` and left out, so one recording does not cost the others their results."""
+    counted = 0  # recordings the first pass told ``progress`` of: the pass one at a time does not count them again
+
+    def first(k: int) -> None:
+        nonlocal counted
+        counted += k
+        progress(k)
+
+    def again(k: int) -> None:
+        nonlocal counted
+        if k > counted:
+            progress(k - counted)
+        counted = max(0, counted - k)
+
     try:
-        return replayer.replay(key, eps, block_size, progress=progress)
+        return replayer.replay(key, eps, block_size, progress=None if progress is None else first)
     except ImpossibleRecording:
         if strict:
             raise
     frames, traces = [], []
     for ep in eps:
         try:
-            f, t = replayer.replay(key, [ep], block_size, progress=progress)
+            f, t = replayer.replay(key, [ep], block_size, progress=None if progress is None else again)
         except ImpossibleRecording as e:
             if on_skip is not None:
                 on_skip(ep.path, f"skipped {e}")
@@ -223,7 +236,7 @@ def iter_replay(paths, method: str, eta: float | None = None, use_actions: bool 
 
         def advance(k: int) -> None:
             nonlocal done
-            k = min(k, len(block) - done)  # a group replayed again one recording at a time counts once
+            k = min(k, len(block) - done)  # never past the block's files
             done += k
             bar.update(k)
 

@@ -512,3 +512,30 @@ def test_the_bar_moves_with_each_block_of_recordings(rescue, rescue_recordings, 
     frames = list(iter_replay(rescue_recordings, "exact", quiet=True))
     assert sum(len(t) for _, t in frames) == 32
     assert [n for n in steps if n] == [10, 10, 10, 2]
+
+
+def test_a_group_replayed_one_by_one_is_counted_once():
+    """Where a group holds an impossible recording, its first pass has told the bar of some recordings before
+    it failed; the pass one recording at a time holds those back, so the bar counts each replayed recording
+    once (it reached 100 % with 20 recordings still to run)."""
+    from inference.replay import _replay_or_skip
+    from recorder import ImpossibleRecording
+
+    class Replayer:
+        def replay(self, key, eps, block_size, progress=None):
+            if len(eps) > 1:
+                progress(2)  # a first block done, then the impossible recording's block fails
+                raise ImpossibleRecording("bad: no θ explains it")
+            if eps[0].path == "bad":
+                raise ImpossibleRecording("bad: no θ explains it")
+            progress(1)
+            return [eps[0].path], [eps[0]]
+
+    from types import SimpleNamespace
+
+    counts, skipped = [], []
+    eps = [SimpleNamespace(path=p) for p in ("a", "b", "bad", "c")]
+    frames, _ = _replay_or_skip(Replayer(), None, eps, 10, False, lambda path, message: skipped.append(path),
+                                counts.append)
+    assert frames == ["a", "b", "c"] and skipped == ["bad"]
+    assert sum(counts) == 3  # a, b, c: once each (before: 2 + 3)

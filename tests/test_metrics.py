@@ -137,13 +137,36 @@ def test_statistics_span_the_scenarios_horizon():
     for horizon, steps in ((200, (14, 30, 50, 100, 200)), (60, (14, 30, 50, 60)), (100, M.HEADLINE_STEPS)):
         frame = old.with_columns(pl.lit(horizon).alias(R.HORIZON))
         assert M.span(frame) == horizon and M.headline_steps(horizon) == steps
-        assert M.p_true_by_step(frame)[R.STEP].to_list() == list(range(horizon + 1))
-        assert M.cell_true_by_step(frame)[R.STEP].max() == horizon
+        series = min(horizon, 100)  # past the paper's 100, a series stops at the longest recording (2 steps here)
+        assert M.p_true_by_step(frame)[R.STEP].to_list() == list(range(series + 1))
+        assert M.cell_true_by_step(frame)[R.STEP].max() == series
         head = M.headline(frame)
         assert [c for c in head.columns if c.startswith("p_true@")] == [f"p_true@{k}" for k in steps]
         mean = (0.8 + 0.9 * (horizon - 1) + 0.6 * horizon) / (2 * horizon)  # r1, r2 carried to the horizon
         assert np.isclose(head["mean_p_true_steps"][0], mean)
         assert M.map_accuracy(frame)[R.STEP].to_list() == list(steps)
+    long = old.with_columns(pl.lit(10**6).alias(R.HORIZON), pl.lit(150).alias(R.N_STEPS))
+    assert M.span(long) == 10**6 and M.series_steps(long) == range(151)  # no 10^6 rows per recording
+
+
+def test_mean_over_steps_equals_the_mean_of_every_carried_step():
+    """The mean over steps 1..last from each trace's recorded rows (its last value times the steps after it)
+    is the plain mean over :func:`at_steps` of 1..last, for traces that end before, at and after ``last``,
+    one of no step at all, and one without ground truth (left out)."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for i, n in enumerate((0, 3, 7, 12)):
+        for k in range(n + 1):
+            rows.append({R.RECORDING: f"r{i}", R.METHOD: "m", R.ETA: 1.0, R.USE_ACTIONS: False, R.STEP: k,
+                         R.N_STEPS: n, R.THETA_TRUE: i, R.P_TRUE: float(rng.random())})
+    rows += [{R.RECORDING: "blind", R.METHOD: "m", R.ETA: 1.0, R.USE_ACTIONS: False, R.STEP: k, R.N_STEPS: 2,
+              R.THETA_TRUE: None, R.P_TRUE: None} for k in range(3)]
+    frame = pl.DataFrame(rows)
+    for last in (1, 5, 7, 20):
+        plain = M.at_steps(frame, range(1, last + 1)).filter(pl.col(R.P_TRUE).is_not_null()).collect()[R.P_TRUE].mean()
+        assert np.isclose(M.mean_p_true_over_steps(frame, last=last)["mean_p_true_steps"][0], plain)
+    assert np.isclose(M.mean_p_true_1_100(frame)["mean_p_true_1_100"][0],
+                      M.mean_p_true_over_steps(frame, last=100)["mean_p_true_steps"][0])
 
 
 def test_headline_table():
@@ -187,3 +210,18 @@ def test_scan_results_reads_folders_lazily(tmp_path):
     lf = R.scan_results(tmp_path)
     assert isinstance(lf, pl.LazyFrame)
     assert_frame_equal(M.mean_p_true(lf, [1]), M.mean_p_true(R.with_categoricals(df), [1]))
+
+
+def test_a_folder_of_old_and_new_files_spans_the_horizon_whatever_their_order(tmp_path):
+    """A folder scan takes the columns of all its files, so a file written before the ``horizon`` column sorted
+    first does not drop it for the others (the report then spanned 100 or 80 steps by the files' names)."""
+    old = results_frame().with_columns(pl.lit("old").alias(R.RECORDING))
+    new = results_frame().with_columns(pl.lit(80).alias(R.HORIZON))
+    for first, second in (("a", "b"), ("b", "a")):
+        folder = tmp_path / first
+        folder.mkdir()
+        old.write_parquet(folder / f"{first}.parquet")
+        new.write_parquet(folder / f"{second}.parquet")
+        scan = R.scan_results(folder)
+        assert M.span(scan) == 80 and scan.select(pl.len()).collect().item() == 10
+        assert M.span(R.scan_results(str(folder / "*.parquet"))) == 80
