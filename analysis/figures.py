@@ -156,8 +156,8 @@ def fig_eta_grid(grid: pl.DataFrame, path: Path, value: str = "mean_p_true_steps
 
 def standard_figures(frame: pl.DataFrame | pl.LazyFrame, out: Path) -> dict[str, Path]:
     """The figures that any results table supports: Fig. 4 and Fig. 3."""
-    out = Path(out)
+    out, steps = Path(out), M.series_steps(frame)
     return {
-        "p_true": fig_p_true(M.p_true_by_step(frame), out / "fig4_p_true.png"),
-        "cells": fig_cells(M.cell_true_by_step(frame), out / "fig3_cells.png"),
+        "p_true": fig_p_true(M.p_true_by_step(frame, steps), out / "fig4_p_true.png"),
+        "cells": fig_cells(M.cell_true_by_step(frame, steps), out / "fig3_cells.png"),
     }

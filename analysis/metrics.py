@@ -44,7 +44,10 @@ def span(frame: pl.DataFrame | pl.LazyFrame) -> int:
     """The last step the statistics of ``frame`` span: its scenario's horizon (column ``horizon``; the longest
     where several are pooled), or where the results predate that column, :data:`PAPER_SPAN` or the longest
     recording's steps, whichever is more. A recording that ended sooner counts with its last posterior."""
-    horizon, longest = _extent(frame)
+    return _span(*_extent(frame))
+
+
+def _span(horizon: int | None, longest: int) -> int:
     return horizon if horizon is not None else max(PAPER_SPAN, longest)
 
 
@@ -62,8 +65,7 @@ def series_steps(frame) -> range:
     recording where that is past the paper's 100 (every curve is flat after it: a horizon of 10^6 would
     otherwise build recordings × 10^6 rows for a flat line)."""
     horizon, longest = _extent(frame)
-    last = horizon if horizon is not None else max(PAPER_SPAN, longest)
-    return range(min(last, max(longest, PAPER_SPAN)) + 1)
+    return range(min(_span(horizon, longest), max(longest, PAPER_SPAN)) + 1)
 
 
 def headline_steps(last: int) -> tuple[int, ...]:
@@ -97,14 +99,16 @@ def mean_p_true(frame, steps: Sequence[int], by: Sequence[str] = (R.METHOD,)) ->
     return p_true_by_step(frame, steps, by).select(*by, R.STEP, "mean_p_true", "recordings")
 
 
-def headline(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,)) -> pl.DataFrame:
-    """One row per group, one column ``p_true@k`` per step (default :func:`headline_steps` of the
-    :func:`span`), and the mean over steps 1.. :func:`span` (``mean_p_true_steps``)."""
-    steps = headline_steps(span(frame)) if steps is None else steps
+def headline(frame, steps: Sequence[int] | None = None, by: Sequence[str] = (R.METHOD,),
+             last: int | None = None) -> pl.DataFrame:
+    """One row per group, one column ``p_true@k`` per step (default :func:`headline_steps` of ``last``), and
+    the mean over steps 1..``last`` (``mean_p_true_steps``; default ``last``: :func:`span`)."""
+    last = span(frame) if last is None else last
+    steps = headline_steps(last) if steps is None else steps
     wide = (mean_p_true(frame, steps, by)
             .with_columns(pl.format("p_true@{}", pl.col(R.STEP)).alias("_col"))
             .pivot(on="_col", index=list(by), values="mean_p_true"))
-    return wide.join(mean_p_true_over_steps(frame, by), on=list(by)).sort(*by)
+    return wide.join(mean_p_true_over_steps(frame, by, last), on=list(by)).sort(*by)
 
 
 def mean_p_true_over_steps(frame, by: Sequence[str] = (R.METHOD,), last: int | None = None) -> pl.DataFrame:
@@ -142,14 +146,15 @@ def _trace_means(frame, by: Sequence[str], last: int) -> pl.LazyFrame:
 COMPARISON_PAIRS = (("learned", "exact"), ("trajectory", "exact-blind"))
 
 
-def comparison(frame, by: Sequence[str] = ()) -> pl.DataFrame:
-    """The paper's headline, each method beside its exact limit: mean P(true θ) over steps 1.. :func:`span` of
+def comparison(frame, by: Sequence[str] = (), last: int | None = None) -> pl.DataFrame:
+    """The paper's headline, each method beside its exact limit: mean P(true θ) over steps 1..``last`` (default
+    :func:`span`) of
     ``learned`` and ``exact`` (behaviour modelled), ``trajectory`` and ``exact-blind`` (behaviour
     ignored), the ratio of each method to its limit, and the two gaps: ``gap_methods`` = learned −
     trajectory (what modelling behaviour buys the learned method) and ``gap_limits`` = exact −
     exact-blind (what it can buy at most, given the data), and each ratio's 95 % interval over the recordings
     (``learned/exact_lo`` / ``_hi``, :func:`ratio_interval`). One row per group of ``by``."""
-    last = span(frame)
+    last = span(frame) if last is None else last
     means = mean_p_true_over_steps(frame, by=(*by, R.METHOD), last=last)
     names = [m for pair in COMPARISON_PAIRS for m in pair]
     missing = set(names) - set(means[R.METHOD].to_list())

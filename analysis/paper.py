@@ -182,13 +182,13 @@ def _run(exp: PaperExperiment, config: dict, stages: _Stages, progress) -> Path:
     for title, body in summary_sections(main):
         sections.append((f"{title}: {len(episodes)} trajectories", body))
     last = M.span(main)
-    per_theta = (M.mean_p_true_over_steps(main, by=(R.METHOD, R.THETA_TRUE))
+    per_theta = (M.mean_p_true_over_steps(main, by=(R.METHOD, R.THETA_TRUE), last=last)
                  .pivot(on=R.METHOD, index=R.THETA_TRUE, values="mean_p_true_steps")
                  .select(R.THETA_TRUE, *exp.methods).sort(R.THETA_TRUE))
     sections.append((f"Mean P(true θ) over steps 1-{last}, per configuration", markdown_table(per_theta)))
     timings["main"] = time.perf_counter() - t
     if all(m in exp.methods for pair in M.COMPARISON_PAIRS for m in pair):
-        progress(headline_sentence(M.comparison(main).row(0, named=True), last))
+        progress(headline_sentence(M.comparison(main, last=last).row(0, named=True), last))
 
     # 3. η at inference (Fig. 5), and the simulated human's η against the model's η
     t = time.perf_counter()
@@ -214,10 +214,11 @@ def _run(exp: PaperExperiment, config: dict, stages: _Stages, progress) -> Path:
                 grid_frames.append(stages.infer(eps, m, eta).with_columns(pl.lit(human_eta).alias("human_eta")))
     grid_results = pl.concat(grid_frames, how="diagonal_relaxed")
     R.write_results(grid_results, out / "results_eta_grid.parquet")
-    grid = M.headline(grid_results, by=(R.METHOD, "human_eta", R.ETA))
+    grid_last = M.span(grid_results)
+    grid = M.headline(grid_results, by=(R.METHOD, "human_eta", R.ETA), last=grid_last)
     for m in exp.grid_methods:
         figures[f"grid_{m}"] = F.fig_eta_grid(grid.filter(pl.col(R.METHOD) == m), out / f"fig5_eta_grid_{m}.png",
-                                              title=f"{m}: mean P(true θ), steps 1-{M.span(grid_results)}")
+                                              title=f"{m}: mean P(true θ), steps 1-{grid_last}")
     sections.append(("Simulated human's η × model's η", markdown_table(grid)))
     timings["eta"] = time.perf_counter() - t
 

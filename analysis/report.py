@@ -39,10 +39,10 @@ def summary_sections(frame: pl.DataFrame | pl.LazyFrame, steps: Sequence[int] | 
     comparison = []
     if all(m in methods for pair in M.COMPARISON_PAIRS for m in pair):
         comparison = [(f"The paper's comparison: each method beside its exact limit (mean P(true θ), steps 1-{last})",
-                       markdown_table(M.comparison(lf)))]
+                       markdown_table(M.comparison(lf, last=last)))]
     return [
         *comparison,
-        ("Mean P(true θ) (Fig. 4)", markdown_table(M.headline(lf, steps))),
+        ("Mean P(true θ) (Fig. 4)", markdown_table(M.headline(lf, steps, last=last))),
         ("Mean probability of each cell's true option (Fig. 3)", markdown_table(wide_cells)),
         ("MAP accuracy", markdown_table(M.map_accuracy(lf, steps))),
         ("Calibration", markdown_table(M.calibration(lf, steps))),

@@ -320,14 +320,14 @@ def scan_results(source: str | Path | Sequence[str | Path]) -> pl.LazyFrame:
                 continue
             # the parquet files only: a results folder often holds figures, reports and .rrd files beside them
             scans.append(pl.scan_parquet(str(p / "**" / "*.parquet"), hive_partitioning=True, missing_columns="insert",
-                                         extra_columns="ignore", schema=_union_schema(sorted(p.rglob("*.parquet")))))
+                                         extra_columns="ignore", schema=_union_schema(results_files(p))))
         elif p.is_file():
             scans.append(pl.scan_parquet(p, missing_columns="insert", extra_columns="ignore"))
         elif any(ch in str(s) for ch in "*?["):
             if not _glob_matches(str(s)):
                 continue
             scans.append(pl.scan_parquet(str(s), hive_partitioning=True, missing_columns="insert", extra_columns="ignore",
-                                         schema=_union_schema(_glob_files(str(s)))))
+                                         schema=_union_schema(results_files(str(s)))))
         else:
             raise FileNotFoundError(f"{s}: no such results file or folder")
     if not scans:
@@ -339,7 +339,7 @@ def _union_schema(files: Sequence[Path]) -> pl.Schema:
     """The columns of every file in ``files`` (each typed as the first file that has it; hive partition columns
     come from the paths, not from here), read from the parquet footers alone."""
     columns: dict = {}
-    for f in files:
+    for f in (f for f in files if f.is_file()):  # a glob may also match folders
         for name, dtype in pl.read_parquet_schema(f).items():
             columns.setdefault(name, dtype)
     return pl.Schema(columns)
@@ -376,12 +376,6 @@ def provenance_table(source: str | Path | Sequence[str | Path]) -> pl.DataFrame:
     schema = {"file": pl.String, "version": pl.String, "command": pl.String, METHOD: pl.String, ETA: pl.Float64,
               LIKELIHOOD: pl.String, BANK_SHA: pl.String, "recordings": pl.Int64}
     return pl.DataFrame(rows, schema=schema)
-
-
-def _glob_files(pattern: str) -> list[Path]:
-    import glob
-
-    return sorted(Path(f) for f in glob.glob(pattern, recursive=True) if Path(f).is_file())
 
 
 def _glob_matches(pattern: str) -> bool:

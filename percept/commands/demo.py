@@ -55,9 +55,9 @@ def run(config: Config) -> int:
                                  rrd=config.out / "demo.rrd")
     infer_cmd.run(infer_cfg)
     frame = pl.read_parquet(infer_cfg.out)
-    steps = M.headline_steps(M.span(frame))  # the paper's steps (its maze's horizon is 100), up to this horizon
-    last = steps[-1]
-    head = M.headline(frame, steps).row(0, named=True)
+    last = M.span(frame)
+    steps = M.headline_steps(last)  # the paper's steps (its maze's horizon is 100), up to this horizon
+    head = M.headline(frame, steps, last=last).row(0, named=True)
     final = M.map_accuracy(frame, steps=(last,)).row(0, named=True)["map_accuracy"]
     print(f"\nsummary (exact filter, {frame[R.RECORDING].n_unique()} planner recordings; an episode that has "
           f"ended counts with its last posterior)")
