@@ -44,16 +44,27 @@ class _Member:
         self.end_fc, self.end = _linear(pred.end_fc, m), _linear(pred.end, m)
         self.emb = pred.action_embedding[m].detach()  # [A+1, D]
         self.q_lstm, self.q_fc, self.q = _lstm(drqn.lstm, m), _linear(drqn.fc, m), _linear(drqn.q, m)
+        self.q_skip = None if drqn.skip is None else drqn.skip[m].detach()  # [F, D]: the observation's rows
+        self.p_skip = None if pred.skip is None else pred.skip[m].detach()  # [F+1, 2D]: fc's, then end_fc's
+        self.d = self.fc.out_features
+
+    def hidden(self, h: torch.Tensor, z: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The pre-activations of fc and end_fc [D] of summary h, whose last observation is z (n_cells: none)."""
+        base, end = self.fc(h), self.end_fc(h)
+        if self.p_skip is not None:
+            base, end = base + self.p_skip[z, : self.d], end + self.p_skip[z, self.d:]
+        return base, end
 
     def advance(self, z: int, state):
         x = nn.functional.one_hot(torch.tensor([[z]]), self.n_cells).float()  # [1, 1, F]
         h, p_state = self.p_lstm(x, None if state is None else state[0])
         hq, q_state = self.q_lstm(x, None if state is None else state[1])
-        q = self.q(torch.relu(self.q_fc(hq[0, 0])))
-        return p_state, q_state, h[0, 0], q
+        pre = self.q_fc(hq[0, 0])
+        q = self.q(torch.relu(pre if self.q_skip is None else pre + self.q_skip[z]))
+        return p_state, q_state, self.hidden(h[0, 0], z), q
 
-    def log_pred(self, h: torch.Tensor, z: int, slots) -> torch.Tensor:
-        feat = torch.relu(self.fc(h)[None] + self.emb[slots])  # [A', D]
+    def log_pred(self, hidden: tuple[torch.Tensor, torch.Tensor], z: int, slots) -> torch.Tensor:
+        feat = torch.relu(hidden[0][None] + self.emb[slots])  # [A', D]
         return torch.log_softmax(self.cat(feat), dim=-1)[:, z]
 
 
@@ -74,7 +85,7 @@ class PerThetaLSTM:
                 row = []
                 for t, mem in enumerate(self.members):
                     zero = torch.zeros(mem.p_lstm.hidden_size)
-                    ll[r, t] = float(mem.log_pred(zero, int(z), [NO_ACTION])[0])
+                    ll[r, t] = float(mem.log_pred(mem.hidden(zero, mem.n_cells), int(z), [NO_ACTION])[0])
                     row.append(mem.advance(int(z), None))
                 state.append(row)
         return state, ll
@@ -88,7 +99,7 @@ class PerThetaLSTM:
                     p_state, q_state, h, q = state[r][t]
                     joint = mem.log_pred(h, int(z), slice(0, N_ACTIONS)) + torch.log_softmax(self.eta * q.double(), -1).float()
                     lp = torch.logsumexp(joint, 0) if action is None else joint[int(action[r])]
-                    not_end = nn.functional.logsigmoid(-mem.end(torch.relu(mem.end_fc(h))))[0]
+                    not_end = nn.functional.logsigmoid(-mem.end(torch.relu(h[1])))[0]
                     ll[r, t] = float(lp + not_end)
                     row.append(mem.advance(int(z), (p_state, q_state)))
                 new.append(row)
@@ -100,7 +111,7 @@ class PerThetaLSTM:
 
     def end(self, state, terminated):
         with torch.inference_mode():
-            logit = np.array([[float(mem.end(torch.relu(mem.end_fc(m[2])))[0]) for mem, m in zip(self.members, row)]
+            logit = np.array([[float(mem.end(torch.relu(m[2][1]))[0]) for mem, m in zip(self.members, row)]
                               for row in state])
         return np.where(np.asarray(terminated)[:, None], -np.logaddexp(0, -logit), -np.logaddexp(0, logit))
 

@@ -79,9 +79,12 @@ def build_models(architecture: dict[str, int], seed: int = 0,
     a = architecture
     members = range(a["n_theta"]) if members is None else members
     n = len(members)
-    return (DRQN(n, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed, members=members),
-            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members),
-            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members, stream=2))
+    return (DRQN(n, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed, members=members,
+                 observation_skip=a.get("drqn_observation_skip", False)),
+            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members,
+                      observation_skip=a.get("predictor_observation_skip", False)),
+            Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members, stream=2,
+                      observation_skip=a.get("predictor_observation_skip", False)))
 
 
 def _umask() -> int | None:
@@ -220,6 +223,9 @@ def load_bank(folder: Path | str | None, scenario: Scenario, as_trained: bool = 
     if arch["n_theta"] != scenario.n_theta or arch["n_cells"] != scenario.world.n_free:
         raise BankError(f"{meta_path}: field 'architecture' has {arch['n_theta']} members over {arch['n_cells']} "
                         f"cells; scenario {scenario.name!r} has {scenario.n_theta} and {scenario.world.n_free}")
+    for key in ("drqn_observation_skip", "predictor_observation_skip"):
+        if key in arch and arch[key] is not True:
+            raise BankError(f"{meta_path}: field 'architecture.{key}' is {arch[key]!r}, expected true (absent: no skip)")
     drqn, predictor, blind = build_models(arch)
     if "drqn_model" in arch or "predictor_model" in arch:  # a network shared by every θ (inference.shared)
         from .shared import build_bank_models, check_architecture

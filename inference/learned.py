@@ -149,9 +149,11 @@ class _OneLayout:
         self.emb = w(pred.action_embedding[:, :N_ACTIONS])  # [Θ, A, D]
         self.cat_w, self.cat_b = w(pred.categorical.weight), w(pred.categorical.bias)  # [Θ, D, F], [Θ, 1, F]
         self.mean_w, self.mean_b = w(pred.mean.weight), w(pred.mean.bias)  # [Θ, D, 2], [Θ, 1, 2]
+        self.head_skip = None if pred.skip is None else w(pred.skip)  # [Θ, F+1, 2D]: the observation's rows
         if drqn is not None:
             self.q_fc_w, self.q_fc_b = w(drqn.fc.weight), w(drqn.fc.bias)  # [Θ, H, D], [Θ, 1, D]
             self.q_out_w, self.q_out_b = w(drqn.q.weight), w(drqn.q.bias)  # [Θ, D, A], [Θ, 1, A]
+            self.q_skip = None if drqn.skip is None else w(drqn.skip)  # [Θ, F, D]: the observation's rows
 
     @staticmethod
     def affine(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -212,10 +214,13 @@ class LearnedMethod:
             self._emb = _t(pred.action_embedding[:, :N_ACTIONS])[..., None]  # [Θ, D, A, 1]
             self._cat_w, self._cat_b = _t(pred.categorical.weight), _t(pred.categorical.bias)  # [Θ, F, D]
             self._mean_w, self._mean_b = _t(pred.mean.weight), _t(pred.mean.bias)  # [Θ, 2, D]
+            self._head_skip = None if pred.skip is None else pred.skip.detach().contiguous()  # [Θ, F+1, 2D]
             if self._drqn is not None:
                 self._q_cell = _Cell(self._drqn.lstm)
                 self._q_fc = (_t(self._drqn.fc.weight), _t(self._drqn.fc.bias))
                 self._q_out = (_t(self._drqn.q.weight), _t(self._drqn.q.bias))  # [Θ, A, D]
+                skip = self._drqn.skip
+                self._q_skip = None if skip is None else skip.detach().contiguous()  # [Θ, F, D]
             self._one = _OneLayout(pred, self._drqn)
 
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
@@ -223,12 +228,17 @@ class LearnedMethod:
         zt = torch.from_numpy(np.asarray(z, dtype=np.int64))
         p_state = self._p_cell(zt, None if state is None else state.p_state)
         y = torch.baddbmm(self._head_b, self._head_w, p_state[0].transpose(1, 2))  # [Θ, 2D, R]: fc and end_fc together
+        if self._head_skip is not None:  # the observation's rows of both hidden layers
+            y += self._head_skip[:, zt].transpose(1, 2)
         base = y[:, : self._d]
         end_logit = torch.baddbmm(self._end_b, self._end_w, y[:, self._d:].relu_())[:, 0]  # [Θ, R]
         if self._drqn is None:
             return LearnedState(None, p_state, base, end_logit, None)
         q_state = self._q_cell(zt, None if state is None else state.q_state)
-        hq = torch.baddbmm(self._q_fc[1], self._q_fc[0], q_state[0].transpose(1, 2)).relu_()
+        hq = torch.baddbmm(self._q_fc[1], self._q_fc[0], q_state[0].transpose(1, 2))  # [Θ, D, R]
+        if self._q_skip is not None:  # the observation's row of the head's hidden layer
+            hq += self._q_skip[:, zt].transpose(1, 2)
+        hq = hq.relu_()
         q = torch.baddbmm(self._q_out[1], self._q_out[0], hq)  # [Θ, A, R]
         log_pi = log_boltzmann(q.double().numpy().transpose(0, 2, 1), self.eta)  # eq. 8's one home, [Θ, R, A]
         return LearnedState(q_state, p_state, base, end_logit, q, log_pi)
@@ -240,12 +250,16 @@ class LearnedMethod:
         one, affine = self._one, _OneLayout.affine
         p_state = self._p_cell.one(z, None if state is None else state.p_state)
         y = affine(p_state[0].numpy(), one.head_w, one.head_b)  # [Θ, 1, 2D]: fc and end_fc together
+        if one.head_skip is not None:
+            y += one.head_skip[:, z][:, None]
         end_logit = affine(np.maximum(y[..., self._d:], 0), one.end_w, one.end_b)[..., 0]  # [Θ, 1]
         base = torch.from_numpy(y[..., : self._d]).transpose(1, 2)  # [Θ, D, 1]
         if self._drqn is None:
             return LearnedState(None, p_state, base, torch.from_numpy(end_logit), None)
         q_state = self._q_cell.one(z, None if state is None else state.q_state)
         hq = affine(q_state[0].numpy(), one.q_fc_w, one.q_fc_b)  # [Θ, 1, D]
+        if one.q_skip is not None:
+            hq += one.q_skip[:, z][:, None]
         q = affine(np.maximum(hq, 0, out=hq), one.q_out_w, one.q_out_b)  # [Θ, 1, A]
         log_pi = log_boltzmann(q.astype(np.float64), self.eta)  # [Θ, 1, A]
         return LearnedState(q_state, p_state, base, torch.from_numpy(end_logit), torch.from_numpy(q).transpose(1, 2), log_pi)
@@ -293,7 +307,8 @@ class LearnedMethod:
         with torch.inference_mode(), flush_denormal():
             state = self._advance_one(None, int(z0[0])) if len(z0) == 1 else self._advance(None, z0)
             if self.likelihood == "categorical":  # log P(z_0 | θ) from the summary before any observation
-                logits, _ = self._pred.heads(self._pred.initial_summary(len(z0)))  # [Θ, R, 1, A+1, F]
+                before = torch.full((self.scenario.n_theta, len(z0), 1), self.scenario.world.n_free)  # no observation yet
+                logits, _ = self._pred.heads(self._pred.initial_summary(len(z0)), z=before)  # [Θ, R, 1, A+1, F]
                 logp = torch.log_softmax(logits[:, :, 0, NO_ACTION], dim=-1)  # [Θ, R, F]
                 ll = logp.gather(-1, torch.from_numpy(np.asarray(z0, dtype=np.int64))[None, :, None]
                                  .expand(logp.shape[0], -1, 1))[..., 0]

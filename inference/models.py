@@ -236,12 +236,23 @@ class DRQN(nn.Module):
     """Behaviour model (II): Q_θ(h_k, a) from the observation history, for every member θ."""
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = DRQN_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0, members: Sequence[int] | None = None):
+                 seed: int = 0, members: Sequence[int] | None = None, observation_skip: bool = False):
         super().__init__()
         init = MemberInit(seed, 0, range(n_members) if members is None else members)
         self.lstm = EnsembleLSTM(n_cells, hidden, init)
         self.fc = EnsembleLinear(hidden, head_hidden, init)
         self.q = EnsembleLinear(head_hidden, N_ACTIONS, init)
+        # the current observation straight into the head's hidden layer, a row per (θ, cell): fc(h_k) + S_θ[z_k]
+        # (zero at the start, drawn from no generator, so a member starts as one without it)
+        n = len(init.generators)
+        self.skip = nn.Parameter(torch.zeros(n, n_cells, head_hidden)) if observation_skip else None
+
+    def hidden_layer(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The head's hidden layer relu(fc(h_k) (+ S_θ[z_k])) [Θ, B, T, D] of summaries h [Θ, B, T, H]."""
+        x = self.fc(h)
+        if self.skip is not None:
+            x = x + skip_rows(self.skip, z)
+        return torch.relu(x)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
@@ -249,7 +260,14 @@ class DRQN(nn.Module):
         each sequence that matter, see :class:`~inference.shared.SharedLSTM`): a per-θ ensemble computes
         every step anyway, and returns no state (None), as a shared network does."""
         h, state = self.lstm(z, state)
-        return self.q(torch.relu(self.fc(h))), (None if steps is not None else state)
+        return self.q(self.hidden_layer(h, z)), (None if steps is not None else state)
+
+
+def skip_rows(table: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """Rows ``table``[θ, z] [Θ, B, T, D] of a per-θ table [Θ, F, D] at inputs z [Θ, B, T] (one lookup)."""
+    n, f = table.shape[:2]
+    offsets = (torch.arange(n) * f).view(n, *[1] * (z.dim() - 1))
+    return F.embedding(z + offsets, table.reshape(n * f, -1))
 
 
 class Predictor(nn.Module):
@@ -261,7 +279,7 @@ class Predictor(nn.Module):
     """
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = PREDICTOR_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0, members: Sequence[int] | None = None, stream: int = 1):
+                 seed: int = 0, members: Sequence[int] | None = None, stream: int = 1, observation_skip: bool = False):
         super().__init__()
         init = MemberInit(seed, stream, range(n_members) if members is None else members)
         self.lstm = EnsembleLSTM(n_cells, hidden, init)
@@ -271,6 +289,10 @@ class Predictor(nn.Module):
         self.mean = EnsembleLinear(head_hidden, 2, init)
         self.end_fc = EnsembleLinear(hidden, head_hidden, init)
         self.end = EnsembleLinear(head_hidden, 1, init)
+        # the summary's last observation z_k straight into both hidden layers, a row per (θ, cell) [Θ, F+1, 2D]
+        # (fc's D, then end_fc's; row F: before any observation); zero at the start, drawn from no generator
+        n = len(init.generators)
+        self.skip = nn.Parameter(torch.zeros(n, n_cells + 1, 2 * head_hidden)) if observation_skip else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
@@ -282,8 +304,13 @@ class Predictor(nn.Module):
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
         return torch.zeros(self.fc.weight.shape[0], batch, 1, self.lstm.hidden)
 
-    def _features(self, h: torch.Tensor, actions: torch.Tensor | None) -> torch.Tensor:
-        base = self.fc(h)  # [Θ, B, T, D]
+    def skip_rows(self, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
+        """The skip's rows [Θ, B, T, D] for fc (``end``: end_fc) at each summary's last observation ``z``
+        [Θ, B, T] (n_cells: the summary before any); 0 without a skip. A skip needs ``z``."""
+        return observation_rows(self.skip, z, end)
+
+    def _features(self, h: torch.Tensor, actions: torch.Tensor | None, z: torch.Tensor | None = None) -> torch.Tensor:
+        base = self.fc(h) + self.skip_rows(z)  # [Θ, B, T, D]
         if actions is None:  # every action slot: [Θ, B, T, A+1, D]
             emb = self.action_embedding[:, None, None]
             return torch.relu(base[..., None, :] + emb)
@@ -291,18 +318,30 @@ class Predictor(nn.Module):
         emb = self.action_embedding[torch.arange(n)[:, None, None], actions]  # [Θ, B, T, D]
         return torch.relu(base + emb)
 
-    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None,
+              z: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Predictions of z_{k+1} from summaries h [Θ, B, T, H] and a_k: ``actions`` [Θ, B, T] long
-        (NO_ACTION for z_0), or None for every slot (adds an axis of A+1 before the last).
+        (NO_ACTION for z_0), or None for every slot (adds an axis of A+1 before the last); ``z`` [Θ, B, T]
+        each summary's last observation z_k (n_cells before any), which a predictor with the skip needs.
         Returns (categorical logits [..., F], expected (row, col) [..., 2])."""
-        x = self._features(h, actions)
+        x = self._features(h, actions, z)
         return self.categorical(x), self.mean(x)
 
-    def end_logit(self, h: torch.Tensor) -> torch.Tensor:
-        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k). A hidden layer of its own: the
-        end is a conjunction (on the exit cell, every injury of θ rescued) that one affine map of
-        the summary fits poorly."""
-        return self.end(torch.relu(self.end_fc(h)))[..., 0]
+    def end_logit(self, h: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k) (``z`` as in :meth:`heads`). A hidden
+        layer of its own: the end is a conjunction (on the exit cell, every injury of θ rescued) that one
+        affine map of the summary fits poorly."""
+        return self.end(torch.relu(self.end_fc(h) + self.skip_rows(z, end=True)))[..., 0]
+
+
+def observation_rows(skip: torch.Tensor | None, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
+    """A predictor's skip rows (:meth:`Predictor.skip_rows`) from its table ``skip`` [Θ, F+1, 2D] (None: 0)."""
+    if skip is None:
+        return 0.0
+    if z is None:
+        raise ValueError("a predictor with the observation skip needs each summary's last observation z")
+    d = skip.shape[-1] // 2
+    return skip_rows(skip[..., d:] if end else skip[..., :d], z)
 
 
 _DENORMAL = threading.local()  # per thread (the flag is a CPU register's): depth of flush_denormal blocks

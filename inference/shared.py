@@ -28,7 +28,10 @@ A bank records which kind each network is in its ``architecture`` (``drqn_model`
 ``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
 ``theta_features`` (C), with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
 (the layers; absent: none), and with dueling heads ``drqn_dueling`` (true; absent: one q head);
-:func:`check_architecture` checks them on load.
+:func:`check_architecture` checks them on load. The observation skips (:class:`ObservationSkip`, rows
+S_θ[z] added to a head's hidden layer) are recorded as ``drqn_observation_skip`` /
+``predictor_observation_skip`` for shared and per-θ networks alike (checked by
+:func:`inference.bank.load_bank`).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, sorted_rows
+from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, observation_rows, skip_rows, sorted_rows
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -232,6 +235,20 @@ class SharedLinear(nn.Module):
                 "bias": self.theta_bias(features).detach()[:, None].clone()}
 
 
+class ObservationSkip(nn.Module):
+    """A per-θ table of rows S_θ[z] = S[z] + Σ_f c_θf S_f[z] over the inputs z ([Θ, F, D]; every entry zero
+    at the start): what the current observation adds to a head's hidden layer, times which cells θ opens."""
+
+    def __init__(self, n_features: int, n_inputs: int, n_out: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(n_inputs, n_out))
+        self.w_f = nn.Parameter(torch.zeros(n_features, n_inputs, n_out))
+
+    def table(self, features: torch.Tensor) -> torch.Tensor:
+        """S_θ of every θ [Θ, F, D] (one matmul)."""
+        return _theta_weights(self.weight, self.w_f, features)
+
+
 class _Conditioned(nn.Module):
     """A shared network that holds the features c_θ [Θ, C] of the configurations it serves (a buffer
     rebuilt from the scenario, not saved: the bank's θ order fixes it)."""
@@ -270,7 +287,7 @@ class SharedDRQN(_Conditioned):
     shared = True
 
     def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
-                 theta_weights: str | tuple[str, ...] = (), dueling: bool = False):
+                 theta_weights: str | tuple[str, ...] = (), dueling: bool = False, observation_skip: bool = False):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed)
         c = features.shape[1]
@@ -281,6 +298,9 @@ class SharedDRQN(_Conditioned):
         self.q = SharedLinear(c, head_hidden, N_ACTIONS, g, "q" in tw)
         # dueling heads (Wang et al. 2016): Q = V + A - mean_a A, ``q`` the advantages A and ``v`` the value
         self.v = SharedLinear(c, head_hidden, 1, g, "q" in tw) if self.dueling else None
+        # the current observation straight into the hidden layer, θ in its rows: S_θ[z] = S[z] + Σ_f c_θf S_f[z]
+        # (zero at the start and drawn from no generator, so the network starts as the one without it)
+        self.skip = ObservationSkip(c, n_cells, head_hidden) if observation_skip else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
@@ -288,7 +308,10 @@ class SharedDRQN(_Conditioned):
         ``steps`` [Θ, B] the recurrence runs only each sequence's first ``steps`` (:class:`SharedLSTM`)."""
         self._check(z)
         h, state = self.lstm(z, self.features, state, steps)
-        x = torch.relu(self.fc(h, self.features))
+        x = self.fc(h, self.features)
+        if self.skip is not None:
+            x = x + skip_rows(self.skip.table(self.features), z)
+        x = torch.relu(x)
         q = self.q(x, self.features)
         if self.v is not None:
             q = self.v(x, self.features) + (q - q.mean(-1, keepdim=True))
@@ -297,8 +320,10 @@ class SharedDRQN(_Conditioned):
     def as_members(self) -> DRQN:
         """The per-θ :class:`~inference.models.DRQN` ensemble computing the same Q (eval mode, no grad): the
         dueling heads' V + A - mean A is affine in the hidden layer, so it folds into one q layer per θ."""
-        out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden)
+        out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden, observation_skip=self.skip is not None)
         state = self._member_dict({"lstm": self.lstm, "fc": self.fc, "q": self.q})
+        if self.skip is not None:
+            state["skip"] = self.skip.table(self.features).detach().clone()
         if self.v is not None:
             v = self.v.member_state(self.features)
             for k in ("weight", "bias"):
@@ -315,7 +340,7 @@ class SharedPredictor(_Conditioned):
     shared = True
 
     def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
-                 theta_weights: str | tuple[str, ...] = ()):
+                 theta_weights: str | tuple[str, ...] = (), observation_skip: bool = False):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed + 1)
         c = features.shape[1]
@@ -328,6 +353,8 @@ class SharedPredictor(_Conditioned):
         self.mean = SharedLinear(c, head_hidden, 2, g, "mean" in tw)
         self.end_fc = SharedLinear(c, hidden, head_hidden, g, "end_fc" in tw)
         self.end = SharedLinear(c, head_hidden, 1, g, "end" in tw)
+        # the summary's last observation into fc's and end_fc's hidden layers (Predictor.skip), θ in its rows
+        self.skip = ObservationSkip(c, n_cells + 1, 2 * head_hidden) if observation_skip else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
@@ -339,25 +366,32 @@ class SharedPredictor(_Conditioned):
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
         return torch.zeros(self.n_theta, batch, 1, self.lstm.hidden)
 
-    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def skip_rows(self, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
+        """As :meth:`inference.models.Predictor.skip_rows`."""
+        return observation_rows(None if self.skip is None else self.skip.table(self.features), z, end)
+
+    def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None,
+              z: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`inference.models.Predictor.heads`: (categorical logits [..., F], expected (row, col) [..., 2])."""
-        base = self.fc(h, self.features)  # [Θ, B, T, D]
+        base = self.fc(h, self.features) + self.skip_rows(z)  # [Θ, B, T, D]
         if actions is None:  # every action slot: [Θ, B, T, A+1, D]
             x = torch.relu(base[..., None, :] + self.action_embedding)
         else:
             x = torch.relu(base + self.action_embedding[actions])
         return self.categorical(x, self.features), self.mean(x, self.features)
 
-    def end_logit(self, h: torch.Tensor) -> torch.Tensor:
+    def end_logit(self, h: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
         """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
-        return self.end(torch.relu(self.end_fc(h, self.features)), self.features)[..., 0]
+        return self.end(torch.relu(self.end_fc(h, self.features) + self.skip_rows(z, end=True)), self.features)[..., 0]
 
     def as_members(self) -> Predictor:
         """The per-θ :class:`~inference.models.Predictor` ensemble computing the same predictions."""
-        out = Predictor(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden)
+        out = Predictor(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden, observation_skip=self.skip is not None)
         state = self._member_dict({name: getattr(self, name) for name in ("lstm", "fc", "categorical", "mean",
                                                                           "end_fc", "end")})
         state["action_embedding"] = self.action_embedding.detach().expand(self.n_theta, -1, -1).clone()
+        if self.skip is not None:
+            state["skip"] = self.skip.table(self.features).detach().clone()
         out.load_state_dict(state)
         return out.eval().requires_grad_(False)
 
@@ -432,13 +466,15 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
         features = theta_features(scenario)
         if drqn_kind == "shared":
             drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
-                              theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False))
+                              theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False),
+                              observation_skip=a.get("drqn_observation_skip", False))
         if predictor_kind == "shared":
             tw = a.get("predictor_theta_weights", ())
+            skip = a.get("predictor_observation_skip", False)
             predictor = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed,
-                                        theta_weights=tw)
+                                        theta_weights=tw, observation_skip=skip)
             blind = SharedPredictor(features, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed + 2,
-                                    theta_weights=tw)
+                                    theta_weights=tw, observation_skip=skip)
     return drqn, predictor, blind
 
 

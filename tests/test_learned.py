@@ -552,7 +552,7 @@ class ReferenceLearned:
         pred, drqn, eta = self.fast._pred, self.fast._drqn, self.fast.eta
         zt = torch.as_tensor(np.asarray(hist), dtype=torch.long).T[None].expand(self.scenario.n_theta, -1, -1)
         h, _ = pred(zt)  # [Θ, R, T, H]
-        logits, mean = pred.heads(h[:, :, -1:])  # [Θ, R, 1, A+1, F]
+        logits, mean = pred.heads(h[:, :, -1:], z=zt[:, :, -1:])  # [Θ, R, 1, A+1, F]
         if self.fast.likelihood == "categorical":
             logp = torch.log_softmax(logits[:, :, 0, :4], dim=-1)  # [Θ, R, A, F]
             log_pred = logp[:, torch.arange(len(z_next)), :, torch.as_tensor(z_next)].transpose(0, 1)
@@ -562,10 +562,11 @@ class ReferenceLearned:
         log_pi = torch.log_softmax(eta * drqn(zt)[0][:, :, -1].double(), -1).float() if drqn else -np.log(4.0)
         joint = log_pred + log_pi
         ll = torch.logsumexp(joint, -1) if action is None else joint[:, torch.arange(len(action)), action]
-        return (ll + torch.nn.functional.logsigmoid(-pred.end_logit(h[:, :, -1:])[..., 0])).T.double().numpy()
+        return (ll + torch.nn.functional.logsigmoid(-pred.end_logit(h[:, :, -1:], zt[:, :, -1:])[..., 0])).T.double().numpy()
 
     def start(self, z0):
-        logits, _ = self.fast._pred.heads(self.fast._pred.initial_summary(len(z0)))
+        before = torch.full((self.scenario.n_theta, len(z0), 1), self.scenario.world.n_free)
+        logits, _ = self.fast._pred.heads(self.fast._pred.initial_summary(len(z0)), z=before)
         ll = torch.log_softmax(logits[:, :, 0, NO_ACTION], -1)[:, torch.arange(len(z0)), torch.as_tensor(z0)]
         ll = ll.T.double().numpy() if self.fast.likelihood == "categorical" else np.zeros((len(z0), self.scenario.n_theta))
         return [list(z0)], ll
@@ -585,7 +586,7 @@ class ReferenceLearned:
     def end(self, state, terminated):
         with torch.no_grad():
             zt = torch.as_tensor(np.asarray(state), dtype=torch.long).T[None].expand(self.scenario.n_theta, -1, -1)
-            logit = self.fast._pred.end_logit(self.fast._pred(zt)[0][:, :, -1:])[..., 0].double()
+            logit = self.fast._pred.end_logit(self.fast._pred(zt)[0][:, :, -1:], zt[:, :, -1:])[..., 0].double()
             ll = torch.where(torch.as_tensor(terminated)[None], torch.nn.functional.logsigmoid(logit),
                              torch.nn.functional.logsigmoid(-logit))
         return ll.T.numpy()

@@ -47,6 +47,10 @@ class DRQNConfig:
     near its state's value. With ``eps_start`` 0.5 and ``eps_end`` 0.2 it narrowed ``hundred``'s
     best-vs-second Q gap toward the planner's on two seeds, but learned / exact went 0.405 → 0.501 and
     0.473 → 0.439 there and 0.975 → 0.945 on ``rescue``: not the default (docs/learned.md)"""
+    observation_skip: bool = False
+    """the current observation z_k also enters the head's hidden layer directly, one row per (θ, cell):
+    relu(fc(h_k) + S_θ[z_k]), S_θ = S + Σ_f c_θf S_f in a shared DRQN (:class:`~inference.shared.ObservationSkip`;
+    zero at the start), so Q_θ can tie an action to the reading and θ's cells without the LSTM's history"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -164,6 +168,10 @@ class PredictorConfig:
     lstm_input, lstm_recurrent, fc, categorical, mean, end_fc and end; "" none (θ in the biases only, the
     banks written before). The default, every head layer, took ``hundred``'s learned/exact from 0.29 to
     0.45 (predictors retrained on one DRQN); θ in the LSTM's weights too gave no more (0.43)"""
+    observation_skip: bool = False
+    """each summary's last observation z_k also enters the heads' hidden layers (fc and end_fc) directly, one
+    row per (θ, cell) as ``drqn.observation_skip`` (the blind predictor's too). Refitted on one DRQN with the
+    skip: ``hundred`` 0.847 → 0.860, ``nine`` 0.800 → 0.783 (one draw each): no gain, not the default"""
     theta_batch: int = 32
     """shared predictors' configurations per gradient step (as ``drqn.theta_batch``); their datasets then
     hold ``episodes · theta_batch / Θ`` episodes per θ, at least ``min_episodes``, so the data and its cost
@@ -358,7 +366,9 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             "head_hidden": config.head_hidden,
             "predictor_hidden": p.shared_hidden if p.model == "shared" else p.hidden,
             **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights),
-            **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {})}
+            **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {}),
+            **({"drqn_observation_skip": True} if d.observation_skip else {}),
+            **({"predictor_observation_skip": True} if p.observation_skip else {})}
 
 
 def theta_epoch(n_theta: int, theta_batch: int) -> int:

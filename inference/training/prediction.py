@@ -24,14 +24,16 @@ def predictor_losses(predictor: Predictor, batch, cells_rc: torch.Tensor) -> tup
     h, _ = predictor(z, steps=length + 1)  # [Θ, B, T+1, H] summaries of Z_0:k (z_0 .. z_length matter)
     h_prev = torch.cat([predictor.initial_summary(b), h[:, :, :-1]], dim=2)
     acts = torch.cat([torch.full((n, b, 1), NO_ACTION), actions], dim=2)  # [Θ, B, T+1]
-    logits, mean = predictor.heads(h_prev, acts)
+    before = predictor.categorical.weight.shape[-1]  # the observation "before any" (n_cells) of h_prev's first
+    z_prev = torch.cat([torch.full((n, b, 1), before), z[:, :, :-1]], dim=2)  # each summary's last observation
+    logits, mean = predictor.heads(h_prev, acts, z_prev)
     k = torch.arange(t1)
     valid = (k <= length[..., None]).float()  # z_0..z_len
     denom = valid.sum((1, 2))
     ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), z.reshape(-1), reduction="none").reshape(z.shape)
     mse = ((mean - cells_rc[z]) ** 2).sum(-1)
     end_target = ((k == length[..., None]) & terminated[..., None]).float()
-    bce = F.binary_cross_entropy_with_logits(predictor.end_logit(h), end_target, reduction="none")
+    bce = F.binary_cross_entropy_with_logits(predictor.end_logit(h, z), end_target, reduction="none")
     per = lambda x: (x * valid).sum((1, 2)) / denom  # noqa: E731
     return per(ce), per(mse), per(bce)
 
