@@ -47,10 +47,13 @@ class DRQNConfig:
     near its state's value. With ``eps_start`` 0.5 and ``eps_end`` 0.2 it narrowed ``hundred``'s
     best-vs-second Q gap toward the planner's on two seeds, but learned / exact went 0.405 → 0.501 and
     0.473 → 0.439 there and 0.975 → 0.945 on ``rescue``: not the default (docs/learned.md)"""
-    observation_skip: bool = False
+    observation_skip: bool = True
     """the current observation z_k also enters the head's hidden layer directly, one row per (θ, cell):
     relu(fc(h_k) + S_θ[z_k]), S_θ = S + Σ_f c_θf S_f in a shared DRQN (:class:`~inference.shared.ObservationSkip`;
-    zero at the start), so Q_θ can tie an action to the reading and θ's cells without the LSTM's history"""
+    zero at the start), so Q_θ can tie an action to the reading and θ's cells without the LSTM's history.
+    Learned / exact: ``hundred`` 0.727 → 0.847 and 0.720 → 0.847 (seeds 0 / 1), ``nine`` 0.590 → 0.800,
+    ``yard`` 0.815 → 0.868, ``rescue`` 0.987 (docs/learned.md, "The reading straight into the heads");
+    false gives the banks before"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
