@@ -52,8 +52,8 @@ class DRQNConfig:
     relu(fc(h_k) + S_θ[z_k]), S_θ = S + Σ_f c_θf S_f in a shared DRQN (:class:`~inference.shared.ObservationSkip`;
     zero at the start), so Q_θ can tie an action to the reading and θ's cells without the LSTM's history.
     Learned / exact: ``hundred`` 0.727 → 0.847 and 0.720 → 0.847 (seeds 0 / 1), ``nine`` 0.590 → 0.800 and
-    0.585 → 0.732, ``yard`` 0.815 → 0.868 and 0.796 → 0.875, ``rescue`` 0.987 (docs/learned.md, "The reading
-    straight into the heads");
+    0.585 → 0.732, ``yard`` 0.815 → 0.868 and 0.796 → 0.875, ``rescue`` 0.987; no gain on ``fork`` (0.916 → 0.894)
+    and ``corridor`` (0.951 → 0.915) (docs/learned.md, "The reading straight into the heads");
     false gives the banks before"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
