@@ -141,12 +141,19 @@ def gate_inputs(z: torch.Tensor, theta_dim: int, w_x: torch.Tensor, bias: torch.
     each entry is the same single sum, bit for bit."""
     n, f = z.shape[theta_dim], w_x.shape[-2]
     at_theta = [n if d == theta_dim else 1 for d in range(z.dim())]
-    offsets = (torch.arange(n) * f).view(at_theta)
     if z.numel() >= n * f:
-        return F.embedding(z + offsets, (w_x + bias[:, None]).reshape(n * f, -1))
+        return per_theta_lookup(w_x + bias[:, None], z, theta_dim)
     if w_x.dim() == 2:
         return F.embedding(z, w_x) + bias.view(*at_theta, -1)
-    return F.embedding(z + offsets, w_x.reshape(n * f, -1)) + bias.view(*at_theta, -1)
+    return per_theta_lookup(w_x, z, theta_dim) + bias.view(*at_theta, -1)
+
+
+def per_theta_lookup(table: torch.Tensor, z: torch.Tensor, theta_dim: int = 0) -> torch.Tensor:
+    """Rows ``table``[θ, z] [..., D] of a per-θ table [Θ, F, D] at inputs ``z`` (long, θ along ``theta_dim``):
+    one lookup in the flattened table."""
+    n, f = table.shape[:2]
+    offsets = (torch.arange(n) * f).view([n if d == theta_dim else 1 for d in range(z.dim())])
+    return F.embedding(z + offsets, table.reshape(n * f, -1))
 
 
 def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
@@ -251,7 +258,7 @@ class DRQN(nn.Module):
         """The head's hidden layer relu(fc(h_k) (+ S_θ[z_k])) [Θ, B, T, D] of summaries h [Θ, B, T, H]."""
         x = self.fc(h)
         if self.skip is not None:
-            x = x + skip_rows(self.skip, z)
+            x = x + per_theta_lookup(self.skip, z)
         return torch.relu(x)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
@@ -262,12 +269,6 @@ class DRQN(nn.Module):
         h, state = self.lstm(z, state)
         return self.q(self.hidden_layer(h, z)), (None if steps is not None else state)
 
-
-def skip_rows(table: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-    """Rows ``table``[θ, z] [Θ, B, T, D] of a per-θ table [Θ, F, D] at inputs z [Θ, B, T] (one lookup)."""
-    n, f = table.shape[:2]
-    offsets = (torch.arange(n) * f).view(n, *[1] * (z.dim() - 1))
-    return F.embedding(z + offsets, table.reshape(n * f, -1))
 
 
 class Predictor(nn.Module):
@@ -304,13 +305,8 @@ class Predictor(nn.Module):
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
         return torch.zeros(self.fc.weight.shape[0], batch, 1, self.lstm.hidden)
 
-    def skip_rows(self, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
-        """The skip's rows [Θ, B, T, D] for fc (``end``: end_fc) at each summary's last observation ``z``
-        [Θ, B, T] (n_cells: the summary before any); 0 without a skip. A skip needs ``z``."""
-        return observation_rows(self.skip, z, end)
-
     def _features(self, h: torch.Tensor, actions: torch.Tensor | None, z: torch.Tensor | None = None) -> torch.Tensor:
-        base = self.fc(h) + self.skip_rows(z)  # [Θ, B, T, D]
+        base = with_observation_rows(self.fc(h), self.skip, z)  # [Θ, B, T, D]
         if actions is None:  # every action slot: [Θ, B, T, A+1, D]
             emb = self.action_embedding[:, None, None]
             return torch.relu(base[..., None, :] + emb)
@@ -331,17 +327,20 @@ class Predictor(nn.Module):
         """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k) (``z`` as in :meth:`heads`). A hidden
         layer of its own: the end is a conjunction (on the exit cell, every injury of θ rescued) that one
         affine map of the summary fits poorly."""
-        return self.end(torch.relu(self.end_fc(h) + self.skip_rows(z, end=True)))[..., 0]
+        return self.end(torch.relu(with_observation_rows(self.end_fc(h), self.skip, z, end=True)))[..., 0]
 
 
-def observation_rows(skip: torch.Tensor | None, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
-    """A predictor's skip rows (:meth:`Predictor.skip_rows`) from its table ``skip`` [Θ, F+1, 2D] (None: 0)."""
+def with_observation_rows(x: torch.Tensor, skip: torch.Tensor | None, z: torch.Tensor | None,
+                          end: bool = False) -> torch.Tensor:
+    """A predictor's hidden layer ``x`` [Θ, B, T, D] (fc's; ``end``: end_fc's) plus its skip's rows at each
+    summary's last observation ``z`` [Θ, B, T] (n_cells: the summary before any), from the per-θ table
+    ``skip`` [Θ, F+1, 2D]; ``x`` itself without a skip. A skip needs ``z``."""
     if skip is None:
-        return 0.0
+        return x
     if z is None:
         raise ValueError("a predictor with the observation skip needs each summary's last observation z")
     d = skip.shape[-1] // 2
-    return skip_rows(skip[..., d:] if end else skip[..., :d], z)
+    return x + per_theta_lookup(skip[..., d:] if end else skip[..., :d], z)
 
 
 _DENORMAL = threading.local()  # per thread (the flag is a CPU register's): depth of flush_denormal blocks

@@ -48,7 +48,8 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, observation_rows, skip_rows, sorted_rows
+from .models import (DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, per_theta_lookup, sorted_rows,
+                     with_observation_rows)
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -310,7 +311,7 @@ class SharedDRQN(_Conditioned):
         h, state = self.lstm(z, self.features, state, steps)
         x = self.fc(h, self.features)
         if self.skip is not None:
-            x = x + skip_rows(self.skip.table(self.features), z)
+            x = x + per_theta_lookup(self.skip.table(self.features), z)
         x = torch.relu(x)
         q = self.q(x, self.features)
         if self.v is not None:
@@ -366,14 +367,14 @@ class SharedPredictor(_Conditioned):
         """The summary before any observation, [Θ, B, 1, H] (zeros), for predicting z_0."""
         return torch.zeros(self.n_theta, batch, 1, self.lstm.hidden)
 
-    def skip_rows(self, z: torch.Tensor | None, end: bool = False) -> torch.Tensor | float:
-        """As :meth:`inference.models.Predictor.skip_rows`."""
-        return observation_rows(None if self.skip is None else self.skip.table(self.features), z, end)
+    def _skip_table(self) -> torch.Tensor | None:
+        """The skip's per-θ table [Θ, F+1, 2D] of the served θ (None without a skip)."""
+        return None if self.skip is None else self.skip.table(self.features)
 
     def heads(self, h: torch.Tensor, actions: torch.Tensor | None = None,
               z: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`inference.models.Predictor.heads`: (categorical logits [..., F], expected (row, col) [..., 2])."""
-        base = self.fc(h, self.features) + self.skip_rows(z)  # [Θ, B, T, D]
+        base = with_observation_rows(self.fc(h, self.features), self._skip_table(), z)  # [Θ, B, T, D]
         if actions is None:  # every action slot: [Θ, B, T, A+1, D]
             x = torch.relu(base[..., None, :] + self.action_embedding)
         else:
@@ -382,7 +383,8 @@ class SharedPredictor(_Conditioned):
 
     def end_logit(self, h: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
         """Logit [Θ, B, T] of P(the episode ends at step k | Z_0:k)."""
-        return self.end(torch.relu(self.end_fc(h, self.features) + self.skip_rows(z, end=True)), self.features)[..., 0]
+        return self.end(torch.relu(with_observation_rows(self.end_fc(h, self.features), self._skip_table(), z, end=True)),
+                        self.features)[..., 0]
 
     def as_members(self) -> Predictor:
         """The per-θ :class:`~inference.models.Predictor` ensemble computing the same predictions."""
@@ -391,7 +393,7 @@ class SharedPredictor(_Conditioned):
                                                                           "end_fc", "end")})
         state["action_embedding"] = self.action_embedding.detach().expand(self.n_theta, -1, -1).clone()
         if self.skip is not None:
-            state["skip"] = self.skip.table(self.features).detach().clone()
+            state["skip"] = self._skip_table().detach().clone()
         out.load_state_dict(state)
         return out.eval().requires_grad_(False)
 
