@@ -45,6 +45,7 @@ class _Member:
         self.emb = pred.action_embedding[m].detach()  # [A+1, D]
         self.q_lstm, self.q_fc, self.q = _lstm(drqn.lstm, m), _linear(drqn.fc, m), _linear(drqn.q, m)
         self.q_skip = None if drqn.skip is None else drqn.skip[m].detach()  # [F, D]: the observation's rows
+        self.q_readout = None if drqn.readout is None else drqn.readout[m].detach()  # [F, D·A]: its readout
         self.p_skip = None if pred.skip is None else pred.skip[m].detach()  # [F+1, 2D]: fc's, then end_fc's
         self.d = self.fc.out_features
 
@@ -60,7 +61,10 @@ class _Member:
         h, p_state = self.p_lstm(x, None if state is None else state[0])
         hq, q_state = self.q_lstm(x, None if state is None else state[1])
         pre = self.q_fc(hq[0, 0])
-        q = self.q(torch.relu(pre if self.q_skip is None else pre + self.q_skip[z]))
+        x = torch.relu(pre if self.q_skip is None else pre + self.q_skip[z])
+        q = self.q(x)
+        if self.q_readout is not None:  # Σ_d x_d R[z]_{d,a}, R[z] row-major [D, A]
+            q = q + x @ self.q_readout[z].reshape(x.shape[0], -1)
         return p_state, q_state, self.hidden(h[0, 0], z), q
 
     def log_pred(self, hidden: tuple[torch.Tensor, torch.Tensor], z: int, slots) -> torch.Tensor:

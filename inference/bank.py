@@ -80,7 +80,8 @@ def build_models(architecture: dict[str, int], seed: int = 0,
     members = range(a["n_theta"]) if members is None else members
     n = len(members)
     return (DRQN(n, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed, members=members,
-                 observation_skip=a.get("drqn_observation_skip", False)),
+                 observation_skip=a.get("drqn_observation_skip", False),
+                 observation_readout=a.get("drqn_observation_readout", False)),
             Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members,
                       observation_skip=a.get("predictor_observation_skip", False)),
             Predictor(n, a["n_cells"], a["predictor_hidden"], a["head_hidden"], seed=seed, members=members, stream=2,
@@ -223,9 +224,9 @@ def load_bank(folder: Path | str | None, scenario: Scenario, as_trained: bool = 
     if arch["n_theta"] != scenario.n_theta or arch["n_cells"] != scenario.world.n_free:
         raise BankError(f"{meta_path}: field 'architecture' has {arch['n_theta']} members over {arch['n_cells']} "
                         f"cells; scenario {scenario.name!r} has {scenario.n_theta} and {scenario.world.n_free}")
-    for key in ("drqn_observation_skip", "predictor_observation_skip"):
+    for key in ("drqn_observation_skip", "predictor_observation_skip", "drqn_observation_readout"):
         if key in arch and arch[key] is not True:
-            raise BankError(f"{meta_path}: field 'architecture.{key}' is {arch[key]!r}, expected true (absent: no skip)")
+            raise BankError(f"{meta_path}: field 'architecture.{key}' is {arch[key]!r}, expected true (absent: none)")
     drqn, predictor, blind = build_models(arch)
     if "drqn_model" in arch or "predictor_model" in arch:  # a network shared by every θ (inference.shared)
         from .shared import build_bank_models, check_architecture

@@ -31,7 +31,7 @@ from recorder.env import sample_categorical
 from .bank import LIKELIHOODS, Bank, load_bank
 from .methods import register_method
 from .models import DRQN, N_ACTIONS, NO_ACTION, LSTMState, flush_denormal, take_members
-from .shared import as_members
+from .shared import as_members, is_shared
 
 
 @dataclass(frozen=True)
@@ -154,6 +154,8 @@ class _OneLayout:
             self.q_fc_w, self.q_fc_b = w(drqn.fc.weight), w(drqn.fc.bias)  # [Θ, H, D], [Θ, 1, D]
             self.q_out_w, self.q_out_b = w(drqn.q.weight), w(drqn.q.bias)  # [Θ, D, A], [Θ, 1, A]
             self.q_skip = None if drqn.skip is None else w(drqn.skip)  # [Θ, F, D]: the observation's rows
+            r = drqn.readout  # [Θ, F, D·A] as [Θ, F, D, A]: the observation's readout of the hidden layer
+            self.q_readout = None if r is None else w(r).reshape(*r.shape[:2], -1, N_ACTIONS)
 
     @staticmethod
     def affine(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -218,9 +220,12 @@ class LearnedMethod:
             if self._drqn is not None:
                 self._q_cell = _Cell(self._drqn.lstm)
                 self._q_fc = (_t(self._drqn.fc.weight), _t(self._drqn.fc.bias))
+                self._d_q = self._drqn.fc.weight.shape[-1]
                 self._q_out = (_t(self._drqn.q.weight), _t(self._drqn.q.bias))  # [Θ, A, D]
                 skip = self._drqn.skip
                 self._q_skip = None if skip is None else skip.detach().contiguous()  # [Θ, F, D]
+                readout = self._drqn.readout  # [Θ, F, D·A] as [Θ, F, D, A]
+                self._q_readout = None if readout is None else readout.detach().unflatten(-1, (self._d_q, N_ACTIONS))
             self._one = _OneLayout(pred, self._drqn)
 
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
@@ -240,6 +245,8 @@ class LearnedMethod:
             hq += self._q_skip[:, zt].transpose(1, 2)
         hq = hq.relu_()
         q = torch.baddbmm(self._q_out[1], self._q_out[0], hq)  # [Θ, A, R]
+        if self._q_readout is not None:  # x · R_θ[z]: [Θ, R, 1, D] @ [Θ, R, D, A]
+            q += (hq.transpose(1, 2).unsqueeze(2) @ self._q_readout[:, zt]).squeeze(2).transpose(1, 2)
         log_pi = log_boltzmann(q.double().numpy().transpose(0, 2, 1), self.eta)  # eq. 8's one home, [Θ, R, A]
         return LearnedState(q_state, p_state, base, end_logit, q, log_pi)
 
@@ -261,6 +268,8 @@ class LearnedMethod:
         if one.q_skip is not None:
             hq += one.q_skip[:, z][:, None]
         q = affine(np.maximum(hq, 0, out=hq), one.q_out_w, one.q_out_b)  # [Θ, 1, A]
+        if one.q_readout is not None:
+            q += np.matmul(hq, one.q_readout[:, z])  # [Θ, 1, D] @ [Θ, D, A]
         log_pi = log_boltzmann(q.astype(np.float64), self.eta)  # [Θ, 1, A]
         return LearnedState(q_state, p_state, base, torch.from_numpy(end_logit), torch.from_numpy(q).transpose(1, 2), log_pi)
 
@@ -402,7 +411,11 @@ class DrqnAgent:
         thetas = np.asarray(thetas, dtype=np.int64)
         n = len(thetas)
         shape, members = _member_layout(thetas, self.members)
-        model = self.model if members is None else take_members(as_members(self.model), torch.from_numpy(members))
+        if members is not None:
+            model = take_members(as_members(self.model), torch.from_numpy(members))
+        else:  # a shared network forms what θ adds to its layers once for the episodes, not at every step
+            with torch.inference_mode():
+                model = self.model.stepper() if is_shared(self.model) else self.model
         state = None
 
         def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -243,7 +243,8 @@ class DRQN(nn.Module):
     """Behaviour model (II): Q_θ(h_k, a) from the observation history, for every member θ."""
 
     def __init__(self, n_members: int, n_cells: int, hidden: int = DRQN_HIDDEN, head_hidden: int = HEAD_HIDDEN,
-                 seed: int = 0, members: Sequence[int] | None = None, observation_skip: bool = False):
+                 seed: int = 0, members: Sequence[int] | None = None, observation_skip: bool = False,
+                 observation_readout: bool = False):
         super().__init__()
         init = MemberInit(seed, 0, range(n_members) if members is None else members)
         self.lstm = EnsembleLSTM(n_cells, hidden, init)
@@ -253,6 +254,9 @@ class DRQN(nn.Module):
         # (zero at the start, drawn from no generator, so a member starts as one without it)
         n = len(init.generators)
         self.skip = nn.Parameter(torch.zeros(n, n_cells, head_hidden)) if observation_skip else None
+        # a readout of the hidden layer per (θ, cell) beside q's: Q_θ(h_k, a) = q(x)_a + x · R_θ[z_k][:, a]
+        # (R_θ[z] a [D, A] matrix stored as a row of D·A; zero at the start, drawn from no generator)
+        self.readout = nn.Parameter(torch.zeros(n, n_cells, head_hidden * N_ACTIONS)) if observation_readout else None
 
     def hidden_layer(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """The head's hidden layer relu(fc(h_k) (+ S_θ[z_k])) [Θ, B, T, D] of summaries h [Θ, B, T, H]."""
@@ -267,7 +271,8 @@ class DRQN(nn.Module):
         each sequence that matter, see :class:`~inference.shared.SharedLSTM`): a per-θ ensemble computes
         every step anyway, and returns no state (None), as a shared network does."""
         h, state = self.lstm(z, state)
-        return self.q(self.hidden_layer(h, z)), (None if steps is not None else state)
+        x = self.hidden_layer(h, z)
+        return with_readout(self.q(x), x, self.readout, z), (None if steps is not None else state)
 
 
 
@@ -328,6 +333,15 @@ class Predictor(nn.Module):
         layer of its own: the end is a conjunction (on the exit cell, every injury of θ rescued) that one
         affine map of the summary fits poorly."""
         return self.end(torch.relu(with_observation_rows(self.end_fc(h), self.skip, z, end=True)))[..., 0]
+
+
+def with_readout(q: torch.Tensor, x: torch.Tensor, readout: torch.Tensor | None, z: torch.Tensor) -> torch.Tensor:
+    """Q [Θ, B, T, A] plus the observation's readout of the hidden layer x [Θ, B, T, D]: Σ_d x_d R_θ[z]_{d,a},
+    ``readout`` [Θ, F, D·A] (R_θ[z] row-major, d the slow axis); ``q`` itself without one."""
+    if readout is None:
+        return q
+    rows = per_theta_lookup(readout, z)  # [Θ, B, T, D·A]
+    return q + (x.unsqueeze(-2) @ rows.unflatten(-1, (x.shape[-1], q.shape[-1]))).squeeze(-2)
 
 
 def with_observation_rows(x: torch.Tensor, skip: torch.Tensor | None, z: torch.Tensor | None,

@@ -49,7 +49,7 @@ from torch import nn
 from recorder import Scenario
 
 from .models import (DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, per_theta_lookup, sorted_rows,
-                     with_observation_rows)
+                     with_observation_rows, with_readout)
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -128,10 +128,19 @@ class SharedLSTM(nn.Module):
         the one recurrence for every θ then computes just those (:func:`sorted_rows`; the same outputs
         there to rounding), the outputs after them are zero, and no final state is returned (None).
         Per-θ recurrent weights compute every step (the outputs past ``steps`` are then the padding's)."""
+        return self.run(z, self.weights(features), state, steps)
+
+    def weights(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """(W_ih rows, recurrent weights per θ or None, b + c_θ W_c) of the θ ``features``: what :meth:`run` takes."""
+        return self.inputs(features), self.recurrent(features), self.theta_bias(features)
+
+    def run(self, z: torch.Tensor, weights: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor],
+            state: LSTMState | None = None, steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+        """:meth:`forward` with the θ rows' ``weights`` (:meth:`weights`) formed already."""
         n, b, t = z.shape
         hd = self.hidden
         h, c = (self.w_h.new_zeros(n, b, hd), self.w_h.new_zeros(n, b, hd)) if state is None else state
-        w_x, w_h, bias = self.inputs(features), self.recurrent(features), self.theta_bias(features)
+        w_x, w_h, bias = weights
         if w_h is not None:  # per-θ recurrent weights: the recurrence of a per-θ ensemble
             out, state = lstm_recurrence(gate_inputs(z.transpose(1, 2), 0, w_x, bias), w_h, h, c)
             return out, (None if steps is not None else state)
@@ -222,13 +231,20 @@ class SharedLinear(nn.Module):
         return _theta_weights(self.weight, self.w_f, features)
 
     def forward(self, x: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        return self.apply_to(x, self.weights(features))
+
+    def weights(self, features: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(W_θ [Θ, in, out], or None without ``theta_weights``; b + c_θ U [Θ, out]) of the θ ``features``."""
+        return (None if self.w_f is None else self.theta_weight(features)), self.theta_bias(features)
+
+    def apply_to(self, x: torch.Tensor, weights: tuple[torch.Tensor | None, torch.Tensor]) -> torch.Tensor:
+        """:meth:`forward` with the θ rows' ``weights`` (:meth:`weights`) formed already."""
         shape = x.shape
-        if self.w_f is None:
-            bias = self.theta_bias(features).reshape(shape[0], *[1] * (x.dim() - 2), -1)
-            return (x @ self.weight) + bias
+        weight, bias = weights
+        if weight is None:
+            return (x @ self.weight) + bias.reshape(shape[0], *[1] * (x.dim() - 2), -1)
         flat = x.reshape(shape[0], -1, shape[-1])  # [Θ, N, in]
-        out = torch.baddbmm(self.theta_bias(features)[:, None], flat, self.theta_weight(features))
-        return out.reshape(*shape[:-1], -1)
+        return torch.baddbmm(bias[:, None], flat, weight).reshape(*shape[:-1], -1)
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state dict of the equivalent :class:`~inference.models.EnsembleLinear` of Θ members."""
@@ -288,7 +304,8 @@ class SharedDRQN(_Conditioned):
     shared = True
 
     def __init__(self, features: torch.Tensor, n_cells: int, hidden: int, head_hidden: int, seed: int = 0,
-                 theta_weights: str | tuple[str, ...] = (), dueling: bool = False, observation_skip: bool = False):
+                 theta_weights: str | tuple[str, ...] = (), dueling: bool = False, observation_skip: bool = False,
+                 observation_readout: bool = False):
         super().__init__(features)
         g = torch.Generator().manual_seed(seed)
         c = features.shape[1]
@@ -302,34 +319,70 @@ class SharedDRQN(_Conditioned):
         # the current observation straight into the hidden layer, θ in its rows: S_θ[z] = S[z] + Σ_f c_θf S_f[z]
         # (zero at the start and drawn from no generator, so the network starts as the one without it)
         self.skip = ObservationSkip(c, n_cells, head_hidden) if observation_skip else None
+        # a readout of the hidden layer per (θ, cell) beside q's (the advantages' with dueling heads):
+        # x · R_θ[z_k] with R_θ = R + Σ_f c_θf R_f, a [D, A] matrix per cell (zero at the start)
+        self.readout = ObservationSkip(c, n_cells, head_hidden * N_ACTIONS) if observation_readout else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
                 steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
         """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state). With
         ``steps`` [Θ, B] the recurrence runs only each sequence's first ``steps`` (:class:`SharedLSTM`)."""
         self._check(z)
-        h, state = self.lstm(z, self.features, state, steps)
-        x = self.fc(h, self.features)
+        return self._run(z, self._weights(), state, steps)
+
+    def _weights(self) -> dict:
+        """Every layer's weights for the θ served now (what θ adds to them, formed once)."""
+        f = self.features
+        parts = {"lstm": self.lstm, "fc": self.fc, "q": self.q, "v": self.v}
+        return ({name: part.weights(f) for name, part in parts.items() if part is not None}
+                | {name: part.table(f) for name, part in (("skip", self.skip), ("readout", self.readout))
+                   if part is not None})
+
+    def _run(self, z: torch.Tensor, w: dict, state: LSTMState | None, steps: torch.Tensor | None = None):
+        h, state = self.lstm.run(z, w["lstm"], state, steps)
+        x = self.fc.apply_to(h, w["fc"])
         if self.skip is not None:
-            x = x + per_theta_lookup(self.skip.table(self.features), z)
+            x = x + per_theta_lookup(w["skip"], z)
         x = torch.relu(x)
-        q = self.q(x, self.features)
+        q = self.q.apply_to(x, w["q"])
+        if self.readout is not None:
+            q = with_readout(q, x, w["readout"], z)
         if self.v is not None:
-            q = self.v(x, self.features) + (q - q.mean(-1, keepdim=True))
+            q = self.v.apply_to(x, w["v"]) + (q - q.mean(-1, keepdim=True))
         return q, state
+
+    def stepper(self):
+        """:meth:`forward` for the θ served now with what θ adds to every layer formed once, not at every
+        call: ``step(z, state) -> (Q, state)``, the same values bit for bit (an agent's episodes, one
+        observation a call, where forming them took a third of each step). Valid while the weights and the
+        served θ stay as they are."""
+        w = {k: tuple(x.detach() if x is not None else None for x in v) if isinstance(v, tuple) else v.detach()
+             for k, v in self._weights().items()}
+
+        def step(z: torch.Tensor, state: LSTMState | None = None):
+            self._check(z)
+            return self._run(z, w, state)
+
+        return step
 
     def as_members(self) -> DRQN:
         """The per-θ :class:`~inference.models.DRQN` ensemble computing the same Q (eval mode, no grad): the
         dueling heads' V + A - mean A is affine in the hidden layer, so it folds into one q layer per θ."""
-        out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden, observation_skip=self.skip is not None)
+        out = DRQN(self.n_theta, self.n_cells, self.lstm.hidden, self.head_hidden, observation_skip=self.skip is not None,
+                   observation_readout=self.readout is not None)
         state = self._member_dict({"lstm": self.lstm, "fc": self.fc, "q": self.q})
         if self.skip is not None:
             state["skip"] = self.skip.table(self.features).detach().clone()
+        if self.readout is not None:
+            state["readout"] = self.readout.table(self.features).detach().clone()
         if self.v is not None:
             v = self.v.member_state(self.features)
             for k in ("weight", "bias"):
                 a = state[f"q.{k}"]
                 state[f"q.{k}"] = v[k] + (a - a.mean(-1, keepdim=True))
+            if self.readout is not None:  # the advantages' readout, centred over the actions as they are
+                r = state["readout"].unflatten(-1, (self.head_hidden, N_ACTIONS))
+                state["readout"] = (r - r.mean(-1, keepdim=True)).flatten(-2)
         out.load_state_dict(state)
         return out.eval().requires_grad_(False)
 
@@ -469,7 +522,8 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
         if drqn_kind == "shared":
             drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
                               theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False),
-                              observation_skip=a.get("drqn_observation_skip", False))
+                              observation_skip=a.get("drqn_observation_skip", False),
+                              observation_readout=a.get("drqn_observation_readout", False))
         if predictor_kind == "shared":
             tw = a.get("predictor_theta_weights", ())
             skip = a.get("predictor_observation_skip", False)

@@ -504,7 +504,9 @@ def test_train_command_smoke(tmp_path, capsys, monkeypatch):
     out, rrd = tmp_path / "bank", tmp_path / "curves.rrd"
     for bad, why in (("drqn.lam=x", "drqn.lam must be of type float"), ("drqn.nope=1", "drqn has no field 'nope'"),
                      ("drqn.model=members", "--networks"), ("drqn.lam=2", "drqn.lam must be in [0, 1], got 2.0"),
-                     ("drqn.collect_policy=soft", "drqn.collect_policy must be greedy or boltzmann")):
+                     ("drqn.collect_policy=soft", "drqn.collect_policy must be greedy or boltzmann"),
+                     ("head_hidden=wide", "head_hidden must be of type int"),
+                     ("seed=3", "or one of the top-level fields eta=VALUE")):
         assert main(["train", "--scenario", str(scenario_file), "--out", str(out), "--set", bad]) == 2
         assert why in capsys.readouterr().err
     # two threads: the supervised classifier is fitted beside the predictor's fit, in the run (not afterwards)
@@ -514,13 +516,14 @@ def test_train_command_smoke(tmp_path, capsys, monkeypatch):
     monkeypatch.setattr("inference.supervised.train_supervised_bank", afterwards)
     assert main(["--threads", "2", "train", "--scenario", str(scenario_file), "--out", str(out), "--preset", "quick",
                  "--seed", "2", "--rrd", str(rrd), "--demos", "1", "--set", "drqn.cross_restarts=1",
-                 "predictor.steps=40"]) == 0
+                 "predictor.steps=40", "head_hidden=16"]) == 0
     monkeypatch.undo()
     assert "training tiny (6 configurations): shared DRQN, " in capsys.readouterr().out  # the budget, before the run
     meta = load_bank(out, parse_scenario(TINY)).meta
     assert meta["seed"] == 2 and meta["train_config"]["drqn"]["demo_episodes"] == 1
     assert meta["train_config"]["drqn"]["pretrain_episodes"] == 16
     assert meta["train_config"]["drqn"]["cross_restarts"] == 1 and meta["train_config"]["predictor"]["steps"] == 40
+    assert meta["train_config"]["head_hidden"] == 16 and meta["architecture"]["head_hidden"] == 16  # a top-level field
     import rerun as rr
 
     paths = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream().to_chunks()}

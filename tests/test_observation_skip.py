@@ -1,6 +1,6 @@
 """The DRQN's observation skip (``drqn.observation_skip``): the current observation's row S_θ[z_k] added to
-the head's hidden layer. Its member form, a bank's round trip, and the filter's fast paths against the
-module forward."""
+the head's hidden layer, and its readout (``drqn.observation_readout``): x · R_θ[z_k] added to Q. Their
+member forms, a bank's round trip, and the filter's fast paths against the module forward."""
 
 import json
 
@@ -50,6 +50,41 @@ def test_skip_adds_the_observations_theta_row_and_folds_into_members(tiny, theta
             assert torch.allclose(drqn(z[[4, 1]])[0], q[[4, 1]], atol=1e-5)
 
 
+@pytest.mark.parametrize("skip, theta_weights, dueling", [(False, "", False), (True, "fc+q", True)])
+def test_readout_adds_the_observations_matrix_times_the_hidden_layer(tiny, skip, theta_weights, dueling):
+    """Q of a shared DRQN with the readout is q(x) + x · (R[z_k] + Σ_f c_θf R_f[z_k]) (the advantages' with
+    dueling heads); it starts as the network without it, and its member form (the readout centred over
+    the actions under dueling heads) gives the same Q for every θ and a served subset."""
+    f = theta_features(tiny)
+    n_cells, d = 7, 6
+    kw = {"theta_weights": theta_weights, "dueling": dueling, "observation_skip": skip}
+    plain = SharedDRQN(f, n_cells, 8, d, seed=3, **kw)
+    drqn = SharedDRQN(f, n_cells, 8, d, seed=3, observation_readout=True, **kw)
+    z = torch.randint(0, n_cells, (tiny.n_theta, 2, 5), generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.equal(drqn(z)[0], plain(z)[0])
+        randomised(drqn, 0)
+        for i, p in enumerate((drqn.readout.weight, drqn.readout.w_f) + ((drqn.skip.weight,) if skip else ())):
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(10 + i)))
+        q, _ = drqn(z)
+        h, _ = drqn.lstm(z, f)
+        pre = drqn.fc(h, f)
+        if skip:
+            pre = pre + drqn.skip.table(f)[torch.arange(tiny.n_theta)[:, None, None], z]
+        x = torch.relu(pre)
+        table = (drqn.readout.weight + torch.einsum("tc,cfe->tfe", f, drqn.readout.w_f)).reshape(tiny.n_theta, n_cells, d, 4)
+        ref = drqn.q(x, f) + torch.einsum("tbkd,tbkda->tbka", x, table[torch.arange(tiny.n_theta)[:, None, None], z])
+        if dueling:
+            ref = drqn.v(x, f) + ref - ref.mean(-1, keepdim=True)
+        assert torch.allclose(q, ref, atol=1e-5)
+        assert not torch.allclose(q, plain(z)[0], atol=1e-3)
+        members = drqn.as_members()
+        assert members.readout.shape == (tiny.n_theta, n_cells, d * 4)
+        assert torch.allclose(members(z)[0], q, atol=1e-5)
+        with drqn.serving(np.array([4, 1])):
+            assert torch.allclose(drqn(z[[4, 1]])[0], q[[4, 1]], atol=1e-5)
+
+
 def test_predictor_skip_adds_the_last_observations_rows_to_both_hidden_layers(tiny):
     """A shared predictor with the skip adds S_θ[z_k]'s first D entries to fc(h_k) and the last D to
     end_fc(h_k) (row n_cells: before any observation); its member form gives the same predictions, and a
@@ -82,31 +117,32 @@ def test_predictor_skip_adds_the_last_observations_rows_to_both_hidden_layers(ti
 
 @pytest.fixture(scope="module", params=["shared", "members"])
 def skip_bank(request, tmp_path_factory, tiny):
-    """A short training with both skips, of shared networks or of per-θ members."""
+    """A short training with both skips and the DRQN's readout, of shared networks or of per-θ members."""
     out = tmp_path_factory.mktemp(f"skip_bank_{request.param}") / "bank"
     overrides = networks(request.param)
-    overrides["drqn"] |= {"observation_skip": True, "iterations": 4, "extra_rounds": 0}
+    overrides["drqn"] |= {"observation_skip": True, "observation_readout": True, "iterations": 4, "extra_rounds": 0}
     overrides["predictor"] |= {"observation_skip": True, "steps": 4, "episodes": 4}
     config = preset("quick", seed=2, blind={"steps": 2, "episodes": 4}, schedule={"eval_episodes": 2}, **overrides)
     return train(tiny, out, config, progress=False)
 
 
 def test_skip_bank_records_trains_and_loads_it(skip_bank, tiny, tmp_path):
-    """The bank records both skips, their trained rows are not zero, it loads into members that compute
-    the trained networks' outputs, and a bad record is refused naming the file and the field."""
+    """The bank records both skips and the readout, their trained rows are not zero, it loads into members
+    that compute the trained networks' outputs, and a bad record is refused naming the file and the field."""
     meta = json.loads((skip_bank / META_FILE).read_text())
     for network in ("drqn", "predictor"):
         assert meta["architecture"][f"{network}_observation_skip"] is True
         assert meta["train_config"][network]["observation_skip"] is True
+    assert meta["architecture"]["drqn_observation_readout"] is True
     trained, bank = load_bank(skip_bank, tiny, as_trained=True), load_bank(skip_bank, tiny)
-    for module in (trained.drqn, trained.predictor, trained.blind):
-        table = module.skip.weight if hasattr(module.skip, "weight") else module.skip
+    for table in (trained.drqn.skip, trained.predictor.skip, trained.blind.skip, trained.drqn.readout):
+        table = table.weight if hasattr(table, "weight") else table
         assert table.abs().max() > 0
     z = torch.randint(0, tiny.world.n_free, (tiny.n_theta, 3, 6), generator=torch.Generator().manual_seed(2))
     assert torch.allclose(bank.drqn(z)[0], trained.drqn(z)[0], atol=1e-5)
     h = trained.predictor(z)[0]
     assert torch.allclose(bank.predictor.heads(h, None, z)[0], trained.predictor.heads(h, None, z)[0], atol=1e-5)
-    for field in ("drqn_observation_skip", "predictor_observation_skip"):
+    for field in ("drqn_observation_skip", "predictor_observation_skip", "drqn_observation_readout"):
         broken = bank_with_architecture_field(skip_bank, tmp_path / field, field, 1)
         with pytest.raises(BankError, match=f"bank.json: field 'architecture.{field}'"):
             load_bank(broken, tiny)
@@ -121,8 +157,8 @@ def test_filter_with_skips_equals_the_modules_batched_online_and_per_theta(skip_
 
     bank = load_bank(skip_bank, tiny)
     with torch.no_grad():
-        for seed, module in enumerate((bank.drqn, bank.predictor)):
-            module.skip.copy_(torch.randn(module.skip.shape, generator=torch.Generator().manual_seed(seed)))
+        for seed, table in enumerate((bank.drqn.skip, bank.predictor.skip, bank.drqn.readout)):
+            table.copy_(torch.randn(table.shape, generator=torch.Generator().manual_seed(seed)))
     fast = LearnedMethod(tiny, bank)
     episodes = [read(p) for p in tiny_recordings[:6]]
     ref = run_batch(ReferenceLearned(fast), episodes, use_actions=use_actions, block_size=1)

@@ -419,3 +419,30 @@ def test_epsilon_boltzmann_collection_explores_then_draws_from_pi(tiny):
     assert np.abs(share - np.bincount(greedy, minlength=4) / len(greedy)).max() > 0.02  # not ε-greedy's shares
     with pytest.raises(ValueError, match="η"):
         DrqnAgent(tiny, model=drqn, mode="epsilon-boltzmann", epsilon=0.1)
+
+
+@pytest.mark.parametrize("theta_weights, dueling, skip, readout", [
+    ("", False, False, False), ("lstm_input+lstm_recurrent+fc+q", True, True, True), ("lstm_input+fc", False, True, False)])
+def test_drqn_stepper_is_forward_bit_for_bit(theta_weights, dueling, skip, readout):
+    """A shared DRQN's ``stepper`` (what θ adds to its layers formed once, an agent's episodes) gives the
+    forward pass's Q and state bit for bit, one observation a call, for the θ served when it was made;
+    and the steps follow the whole sequence's forward pass."""
+    from test_shared_theta_weights import randomised
+
+    scenario = parse_scenario(TINY)
+    f = theta_features(scenario)
+    drqn = SharedDRQN(f, scenario.world.n_free, 8, 6, seed=1, theta_weights=theta_weights, dueling=dueling,
+                      observation_skip=skip, observation_readout=readout)
+    randomised(drqn, 2)
+    rows = np.array([5, 0, 3])
+    z = torch.randint(0, scenario.world.n_free, (len(rows), 2, 6), generator=torch.Generator().manual_seed(3))
+    with torch.inference_mode(), drqn.serving(rows):
+        step, whole = drqn.stepper(), drqn(z)[0]
+        a = b = None
+        for k in range(z.shape[-1]):
+            qa, a = step(z[..., k: k + 1], a)
+            qb, b = drqn(z[..., k: k + 1], b)
+            assert torch.equal(qa, qb) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+            assert torch.allclose(qa[:, :, 0], whole[:, :, k], atol=1e-5)
+        with pytest.raises(ValueError, match="serves its 3 configurations"):
+            step(z[:2, :, :1])

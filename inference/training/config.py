@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 import typing
 from dataclasses import dataclass, field
 
@@ -55,6 +56,10 @@ class DRQNConfig:
     0.585 → 0.732, ``yard`` 0.815 → 0.868 and 0.796 → 0.875, ``rescue`` 0.987; no gain on ``fork`` (0.916 → 0.894)
     and ``corridor`` (0.951 → 0.915) (docs/learned.md, "The reading straight into the heads");
     false gives the banks before"""
+    observation_readout: bool = False
+    """the head's output also reads its hidden layer x through a matrix per (θ, cell) of the current
+    observation: Q_θ(h_k, a) = q(x)_a + x · R_θ[z_k][:, a], R_θ = R + Σ_f c_θf R_f in a shared DRQN (zero at the
+    start), so the history's features (what has been rescued) can weigh each action differently at each reading"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
@@ -303,20 +308,31 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
+TOP_LEVEL_FLAGS = ("preset", "seed")
+"""top-level fields that ``--set`` leaves to their own flags (``--preset``, ``--seed``)"""
+
+
 def parse_overrides(items: list[str], into: dict | None = None) -> dict:
-    """``GROUP.FIELD=VALUE`` strings (``percept train --set``) as :meth:`TrainConfig.replace` overrides, merged
-    into ``into`` (a new dict by default) and returned; each is checked against the config's fields and their
-    types; VALUE is JSON or a bare string (``drqn.theta_weights=fc+q``). Raises ValueError naming the item."""
+    """``GROUP.FIELD=VALUE`` strings (``percept train --set``), or ``FIELD=VALUE`` for a top-level field
+    (``head_hidden=128``), as :meth:`TrainConfig.replace` overrides, merged into ``into`` (a new dict by
+    default) and returned; each is checked against the config's fields and their types; VALUE is JSON or a
+    bare string (``drqn.theta_weights=fc+q``). Raises ValueError naming the item."""
     out = {} if into is None else into
-    groups = {n: c for n, c in typing.get_type_hints(TrainConfig).items() if dataclasses.is_dataclass(c)}
+    hints = typing.get_type_hints(TrainConfig)
+    groups = {n: c for n, c in hints.items() if dataclasses.is_dataclass(c)}
+    top = {n: k for n, k in hints.items() if n not in groups and n not in TOP_LEVEL_FLAGS}
     for item in items:
         key, eq, text = item.partition("=")
         group, dot, name = key.partition(".")
-        if not eq or not dot:
-            raise ValueError(f"--set {item!r}: expected GROUP.FIELD=VALUE, e.g. drqn.cross_restarts=1")
-        if group not in groups:
+        if not eq or not dot and key not in top:
+            raise ValueError(f"--set {item!r}: expected GROUP.FIELD=VALUE (e.g. drqn.cross_restarts=1) or one of "
+                             f"the top-level fields {', '.join(f'{n}=VALUE' for n in top)}")
+        if not dot:
+            group, name, kinds = None, key, top
+        elif group not in groups:
             raise ValueError(f"--set {item!r}: unknown group {group!r} (one of {', '.join(groups)})")
-        kinds = typing.get_type_hints(groups[group])
+        else:
+            kinds = typing.get_type_hints(groups[group])
         if name not in kinds:
             raise ValueError(f"--set {item!r}: {group} has no field {name!r} (its fields: {', '.join(kinds)})")
         try:
@@ -324,10 +340,17 @@ def parse_overrides(items: list[str], into: dict | None = None) -> dict:
         except json.JSONDecodeError:
             value = text
         kind = kinds[name]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # eta: float | None
+            kind = next(k for k in typing.get_args(kind) if k is not type(None))
         want = {int: int, float: (int, float), bool: bool, str: str}.get(kind)
+        where = name if group is None else f"{group}.{name}"
         if want is not None and (not isinstance(value, want) or (kind is not bool and isinstance(value, bool))):
-            raise ValueError(f"--set {item!r}: {group}.{name} must be of type {kind.__name__}, got {text!r}")
-        out.setdefault(group, {})[name] = float(value) if kind is float else value
+            raise ValueError(f"--set {item!r}: {where} must be of type {kind.__name__}, got {text!r}")
+        value = float(value) if kind is float else value
+        if group is None:
+            out[name] = value
+        else:
+            out.setdefault(group, {})[name] = value
     return out
 
 
@@ -372,6 +395,7 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights),
             **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {}),
             **({"drqn_observation_skip": True} if d.observation_skip else {}),
+            **({"drqn_observation_readout": True} if d.observation_readout else {}),
             **({"predictor_observation_skip": True} if p.observation_skip else {})}
 
 

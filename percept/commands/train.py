@@ -132,8 +132,11 @@ def run(config: Config) -> int:
             raise ValueError("--set drqn.model / predictor.model: choose the networks with --networks")
     except ValueError as e:
         raise CommandError(str(e)) from None
-    for group, fields in parsed.items():
-        overrides.setdefault(group, {}).update(fields)
+    for name, value in parsed.items():  # a group's fields, or a top-level field's value
+        if isinstance(value, dict):
+            overrides.setdefault(name, {}).update(value)
+        else:
+            overrides[name] = value
     try:  # a value out of its range (--set drqn.lam=2) is refused by the config itself
         jobs = [Job(s, config.out / s.name / f"seed{seed}" if several else config.out,
                     preset(config.preset, seed=seed, **overrides)) for s in scenarios for seed in config.seed]
