@@ -832,3 +832,27 @@ def test_train_summary_names_twenty_configurations_then_points_to_the_bank(rescu
     assert stuck.startswith("30 configuration(s)") and "θ 19 … (all in" in stuck and "θ 20" not in stuck
     assert short.startswith("25 configuration(s)") and "θ 19 (" in short and "θ 20 (" not in short
     assert short.endswith("metrics.short_thetas)") and len(short) < 2000
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.3, 1.0])
+def test_peng_targets_follow_the_backward_recursion(lam):
+    """Peng's Q(λ) returns of the TD loss against the recursion written out per episode in plain Python,
+    for episodes that end by termination (bootstrap 0) or by the horizon, of every length from 1 to T."""
+    from inference.training.rl import peng_targets
+
+    g = torch.Generator().manual_seed(4)
+    n, b, t, gamma = 3, 5, 9, 0.9
+    v, rewards = torch.randn(n, b, t + 1, generator=g), torch.randn(n, b, t, generator=g)
+    length = torch.randint(1, t + 1, (n, b), generator=g)
+    length[0, 0], length[0, 1] = 1, t
+    terminated = torch.rand(n, b, generator=g) < 0.5
+    y = peng_targets(v, rewards, length, terminated, gamma, lam)
+    for i in range(n):
+        for j in range(b):
+            L = int(length[i, j])
+            ref = [0.0] * L
+            ref[L - 1] = float(rewards[i, j, L - 1]) + gamma * (0.0 if terminated[i, j] else float(v[i, j, L]))
+            for k in range(L - 2, -1, -1):
+                ref[k] = float(rewards[i, j, k]) + gamma * ((1 - lam) * float(v[i, j, k + 1]) + lam * ref[k + 1])
+            assert np.allclose(y[i, j, :L].numpy(), ref, atol=1e-5), (i, j)
+            assert torch.all(y[i, j, L:] == 0)

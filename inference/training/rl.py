@@ -4,6 +4,8 @@ algorithm; λ = 0 gives one-step targets), for every θ at once."""
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -25,18 +27,34 @@ def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, lam: float) -> torch.
     with torch.no_grad():
         q_target, _ = target(z, steps=steps)
         v = q_target.gather(-1, q.detach().argmax(-1, keepdim=True))[..., 0]  # [Θ, B, T+1]
-        g = torch.zeros_like(v[..., 0])
-        ys = []
-        for i in range(t - 1, -1, -1):
-            at_end = (i + 1) == length
-            v_next = torch.where(at_end & terminated, 0.0, v[..., i + 1])
-            g = rewards[..., i] + gamma * torch.where(at_end, v_next, (1 - lam) * v_next + lam * g)
-            ys.append(g)
-        y = torch.stack(ys[::-1], dim=-1)
+        y = peng_targets(v, rewards, length, terminated, gamma, lam)
     q_sa = q[:, :, :t].gather(-1, actions[..., None])[..., 0]  # [Θ, B, T]
     valid = torch.arange(t) < length[..., None]
     huber = F.smooth_l1_loss(q_sa, y, reduction="none")
     return (huber * valid).sum((1, 2)) / valid.sum((1, 2)).clamp(min=1)
+
+
+def peng_targets(v: torch.Tensor, rewards: torch.Tensor, length: torch.Tensor, terminated: torch.Tensor,
+                 gamma: float, lam: float) -> torch.Tensor:
+    """Peng's Q(λ) returns [Θ, B, T] of episodes of ``length`` actions (``rewards`` [Θ, B, T], bootstrap values
+    ``v`` [Θ, B, T+1]; past ``length`` the entries are 0): the backward recursion
+    g_i = r_i + γ ((1 - λ) v_i+1 + λ g_i+1), with g_L-1 = r_L-1 + γ v_L (0 if ``terminated``), unrolled into
+    g_i = Σ_j≥i (γλ)^(j-i) u_j, one matmul with a [T, T] matrix instead of T steps of small ops (each u_j its
+    step's reward and bootstrap share)."""
+    t = rewards.shape[-1]
+    idx = torch.arange(t)
+    last = idx == (length[..., None] - 1)
+    v_next = v[..., 1:]
+    u = rewards + gamma * torch.where(last, torch.where(terminated[..., None], 0.0, v_next), (1 - lam) * v_next)
+    u = torch.where(idx < length[..., None], u, 0.0)
+    return u @ _discounts(t, gamma * lam)
+
+
+@lru_cache(maxsize=8)
+def _discounts(t: int, rate: float) -> torch.Tensor:
+    """W [T, T] with W[j, i] = rate^(j - i) for j ≥ i, else 0 (0^0 = 1: λ = 0 gives one-step targets)."""
+    d = torch.arange(t)[:, None] - torch.arange(t)[None]
+    return torch.where(d >= 0, torch.tensor(rate, dtype=torch.float64) ** d.clamp(min=0), 0.0).float()
 
 
 class QLearner:
