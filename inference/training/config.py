@@ -308,6 +308,10 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
+ADDED_DRQN_FIELDS = {"observation_readout": False}
+"""DRQN fields added after checkpoints were written, with the value their absence means (what such a run
+trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
+
 TOP_LEVEL_FLAGS = ("preset", "seed")
 """top-level fields that ``--set`` leaves to their own flags (``--preset``, ``--seed``)"""
 

@@ -43,7 +43,7 @@ from ..learned import DrqnAgent
 from ..models import DRQN, flush_denormal, take_members, torch_threads
 from ..shared import build_bank_models, is_shared, serving
 from . import episodes as E
-from .config import TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
+from .config import ADDED_DRQN_FIELDS, TrainConfig, architecture, data_episodes, resolve, resolved_config, theta_rows
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts, relabel
@@ -184,7 +184,10 @@ class _Run:
         path = folder / CHECKPOINT_FILE
         ck = self._checkpoint(path, "to take the DRQN from", "its DRQN may differ from what this percept trains")
         for name in ("drqn", "head_hidden"):  # what the DRQN's weights depend on
-            if ck["config"].get(name) != self.resolved[name]:
+            theirs = ck["config"].get(name)
+            if name == "drqn" and isinstance(theirs, dict):  # written before a field was added: what its absence meant
+                theirs = ADDED_DRQN_FIELDS | theirs
+            if theirs != self.resolved[name]:
                 raise BankError(f"{path}: field 'config.{name}' differs from this run's; only the predictors' "
                                 f"config may differ")
         if ck["members"].tolist() != self.members.tolist():
