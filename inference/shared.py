@@ -254,7 +254,8 @@ class SharedLinear(nn.Module):
 
 class ObservationSkip(nn.Module):
     """A per-θ table of rows S_θ[z] = S[z] + Σ_f c_θf S_f[z] over the inputs z ([Θ, F, D]; every entry zero
-    at the start): what the current observation adds to a head's hidden layer, times which cells θ opens."""
+    at the start): what the current observation adds to a head's hidden layer, times which cells θ opens (the
+    skips), or the observation's readout matrix R_θ[z] flattened to a row of D · A (the DRQN's readout)."""
 
     def __init__(self, n_features: int, n_inputs: int, n_out: int):
         super().__init__()

@@ -44,9 +44,9 @@ class Config(ExecutorOptions):
     --groups, --executor ray or several banks: members); members: one DRQN and predictor pair per θ (θ groups
     can be trained apart); shared: one of each for every θ; shared-drqn: the DRQN shared, the predictors per θ"""
     set: list[str] = field(default_factory=list)
-    """config overrides on top of the preset, GROUP.FIELD=VALUE (JSON values or bare strings), e.g.
-    drqn.cross_restarts=1 drqn.lam=0.5 predictor.steps=2400; the fields are those of bank.json's train_config,
-    which records them"""
+    """config overrides on top of the preset, GROUP.FIELD=VALUE or FIELD=VALUE for a top-level field (JSON values
+    or bare strings), e.g. drqn.cross_restarts=1 drqn.lam=0.5 predictor.steps=2400 head_hidden=128; the fields are
+    those of bank.json's train_config, which records them"""
     resume: bool = False
     """continue an interrupted run from the checkpoint in --out"""
     overwrite: bool = False
