@@ -220,12 +220,11 @@ class LearnedMethod:
             if self._drqn is not None:
                 self._q_cell = _Cell(self._drqn.lstm)
                 self._q_fc = (_t(self._drqn.fc.weight), _t(self._drqn.fc.bias))
-                self._d_q = self._drqn.fc.weight.shape[-1]
                 self._q_out = (_t(self._drqn.q.weight), _t(self._drqn.q.bias))  # [Θ, A, D]
                 skip = self._drqn.skip
                 self._q_skip = None if skip is None else skip.detach().contiguous()  # [Θ, F, D]
                 readout = self._drqn.readout  # [Θ, F, D·A] as [Θ, F, D, A]
-                self._q_readout = None if readout is None else readout.detach().unflatten(-1, (self._d_q, N_ACTIONS))
+                self._q_readout = None if readout is None else readout.detach().unflatten(-1, (-1, N_ACTIONS))
             self._one = _OneLayout(pred, self._drqn)
 
     def _advance(self, state: LearnedState | None, z: np.ndarray) -> LearnedState:
@@ -413,9 +412,11 @@ class DrqnAgent:
         shape, members = _member_layout(thetas, self.members)
         if members is not None:
             model = take_members(as_members(self.model), torch.from_numpy(members))
-        else:  # a shared network forms what θ adds to its layers once for the episodes, not at every step
+        elif is_shared(self.model):  # what θ adds to its layers, formed once for the episodes, not at every step
             with torch.inference_mode():
-                model = self.model.stepper() if is_shared(self.model) else self.model
+                model = self.model.stepper()
+        else:
+            model = self.model
         state = None
 
         def act(z: np.ndarray, rescued: np.ndarray, u: np.ndarray) -> np.ndarray:

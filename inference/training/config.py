@@ -60,8 +60,8 @@ class DRQNConfig:
     """the head's output also reads its hidden layer x through a matrix per (θ, cell) of the current
     observation: Q_θ(h_k, a) = q(x)_a + x · R_θ[z_k][:, a], R_θ = R + Σ_f c_θf R_f in a shared DRQN (zero at the
     start), so the history's features (what has been rescued) can weigh each action differently at each reading.
-    On ``nine`` (seed 0, with the skip) learned / exact 0.743 against the skip alone's 0.800, as was a head twice as
-    wide (``head_hidden=128``: 0.759): not the default (docs/learned.md, "A readout per reading")"""
+    On ``nine`` (seed 0, with the skip) learned / exact 0.743 against the skip alone's 0.800 (a head twice as wide,
+    ``head_hidden=128``, gave 0.759): not the default (docs/learned.md, "Where `nine`'s gap is now")"""
     theta_batch: int = 32
     """a shared DRQN's configurations per iteration: each iteration collects and learns on this many θ
     (a fresh share of a per-epoch permutation), so its cost does not grow with Θ (0 or ≥ Θ: every θ;
