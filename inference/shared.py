@@ -27,7 +27,8 @@ same batched filter as a per-θ one.
 A bank records which kind each network is in its ``architecture`` (``drqn_model``,
 ``predictor_model``: ``members`` or ``shared``; absent: ``members``, the banks written before) and
 ``theta_features`` (C), with θ-conditioned weights ``drqn_theta_weights`` / ``predictor_theta_weights``
-(the layers; absent: none), and with dueling heads ``drqn_dueling`` (true; absent: one q head);
+(the layers; absent: none), a shared DRQN's extra terms of c_θ ``drqn_theta_terms`` (:func:`drqn_features`;
+absent: none), and with dueling heads ``drqn_dueling`` (true; absent: one q head);
 :func:`check_architecture` checks them on load. The observation skips (:class:`ObservationSkip`, rows
 S_θ[z] added to a head's hidden layer) are recorded as ``drqn_observation_skip`` /
 ``predictor_observation_skip`` for shared and per-θ networks alike (checked by
@@ -78,6 +79,38 @@ def theta_features(scenario: Scenario) -> torch.Tensor:
     option in θ (C = Σ options over the cells)."""
     digits = torch.from_numpy(scenario.digits_table)  # [Θ, cells]
     return torch.cat([F.one_hot(digits[:, j], radix).float() for j, radix in enumerate(scenario.radices)], dim=1)
+
+
+THETA_TERMS = ("pairs", "own")
+"""terms a shared DRQN may add to c_θ (``theta_terms``): ``pairs`` the products of two cells' options (for each
+pair of cells, an indicator per pair of non-first options: what the layout makes of two cells together, which a
+sum over single cells cannot weigh), ``own`` the one-hot of θ itself (a term, and so a bias and a skip table, per
+configuration: parameters then grow with Θ, the cost of a step hardly)"""
+
+
+def theta_terms(spec: str | list | tuple) -> tuple[str, ...]:
+    """The extra terms named by ``spec`` (+-joined or a list; "" none), in :data:`THETA_TERMS`' order; a
+    ValueError for a name it does not have."""
+    names = [x for x in spec.split("+") if x] if isinstance(spec, str) else list(spec)
+    for name in names:
+        if not isinstance(name, str) or name not in THETA_TERMS:
+            raise ValueError(f"drqn theta_terms: {name!r} is not one of {', '.join(THETA_TERMS)}")
+    return tuple(x for x in THETA_TERMS if x in names)
+
+
+def drqn_features(scenario: Scenario, terms: str | list | tuple = ()) -> torch.Tensor:
+    """The shared DRQN's c_θ [Θ, C'] : :func:`theta_features` followed by the columns of each of ``terms``
+    (:data:`THETA_TERMS`)."""
+    base = theta_features(scenario)
+    columns = [base]
+    for term in theta_terms(terms):
+        if term == "pairs":
+            digits = torch.from_numpy(scenario.digits_table)  # [Θ, cells]
+            single = [F.one_hot(digits[:, j], radix)[:, 1:].float() for j, radix in enumerate(scenario.radices)]
+            columns += [(a[:, :, None] * b[:, None, :]).flatten(1) for j, a in enumerate(single) for b in single[j + 1:]]
+        else:  # own
+            columns.append(torch.eye(scenario.n_theta))
+    return torch.cat(columns, dim=1)
 
 
 def _uniform(generator: torch.Generator, shape: tuple[int, ...], bound: float) -> nn.Parameter:
@@ -463,10 +496,12 @@ def model_kinds(architecture: dict) -> tuple[str, str]:
 
 
 def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: str,
-                        drqn_theta_weights: str = "", predictor_theta_weights: str = "") -> dict:
+                        drqn_theta_weights: str = "", predictor_theta_weights: str = "",
+                        drqn_theta_terms: str = "") -> dict:
     """The architecture fields a bank with a shared network adds (none for per-θ members only); a shared
     network with θ-conditioned weights adds ``drqn_theta_weights`` / ``predictor_theta_weights``, the
-    list of those layers (absent: none, θ in the biases only, as every bank written before)."""
+    list of those layers (absent: none, θ in the biases only, as every bank written before), and a shared DRQN with
+    extra terms of c_θ ``drqn_theta_terms`` (:func:`drqn_features`; absent: none)."""
     if (drqn_model, predictor_model) == ("members", "members"):
         return {}
     out = {"drqn_model": drqn_model, "predictor_model": predictor_model, "theta_features": int(sum(scenario.radices))}
@@ -475,6 +510,9 @@ def shared_architecture(scenario: Scenario, drqn_model: str, predictor_model: st
         layers = theta_layers(network, spec)
         if layers and model == "shared":
             out[f"{network}_theta_weights"] = list(layers)
+    terms = theta_terms(drqn_theta_terms)
+    if terms and drqn_model == "shared":
+        out["drqn_theta_terms"] = list(terms)
     return out
 
 
@@ -497,6 +535,16 @@ def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, 
             if not ok:
                 raise error(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected a non-empty list of distinct layers "
                             f"of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
+    if "drqn_theta_terms" in architecture:
+        value = architecture["drqn_theta_terms"]
+        try:
+            ok = model_kinds(architecture)[0] == "shared" and isinstance(value, list) and bool(value) \
+                and list(theta_terms(value)) == value
+        except ValueError:
+            ok = False
+        if not ok:
+            raise error(f"{meta_path}: field 'architecture.drqn_theta_terms' is {value!r}, expected a non-empty list of "
+                        f"distinct terms of a shared drqn in order, among {', '.join(THETA_TERMS)} (absent: none)")
     if "drqn_dueling" in architecture and (architecture["drqn_dueling"] is not True
                                            or model_kinds(architecture)[0] != "shared"):
         raise error(f"{meta_path}: field 'architecture.drqn_dueling' is {architecture['drqn_dueling']!r}, expected true "
@@ -521,7 +569,7 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
     if "shared" in (drqn_kind, predictor_kind):
         features = theta_features(scenario)
         if drqn_kind == "shared":
-            drqn = SharedDRQN(features, a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
+            drqn = SharedDRQN(drqn_features(scenario, a.get("drqn_theta_terms", ())), a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
                               theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False),
                               observation_skip=a.get("drqn_observation_skip", False),
                               observation_readout=a.get("drqn_observation_readout", False))

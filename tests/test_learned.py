@@ -432,21 +432,26 @@ def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
         train(tiny, tmp_path / "z", config.replace(head_hidden=8), progress=False, drqn_from=tiny_bank)
     with pytest.raises(BankError, match="no checkpoint"):
         train(tiny, tmp_path / "y", config, progress=False, drqn_from=tmp_path / "nothing")
-    # a checkpoint written before drqn.observation_readout existed: its absence means off, as it trained
+    # a checkpoint written before drqn.observation_readout and drqn.theta_terms existed: their absence means
+    # off, as it trained
     import shutil
 
+    from inference.training.config import ADDED_DRQN_FIELDS
     from inference.training.pipeline import CHECKPOINT_FILE
 
     older = tmp_path / "older"
     shutil.copytree(tiny_bank, older)
     ck = torch.load(older / CHECKPOINT_FILE, weights_only=True)
-    del ck["config"]["drqn"]["observation_readout"]
+    for name in ADDED_DRQN_FIELDS:
+        del ck["config"]["drqn"][name]
     torch.save(ck, older / CHECKPOINT_FILE)
     adopted = load_bank(train(tiny, tmp_path / "adopted", config, progress=False, drqn_from=older), tiny)
     for a, b in zip(base.drqn.state_dict().values(), adopted.drqn.state_dict().values(), strict=True):
         assert torch.equal(a, b)
     with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
         train(tiny, tmp_path / "w", config.replace(drqn={"observation_readout": True}), progress=False, drqn_from=older)
+    with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
+        train(tiny, tmp_path / "v", config.replace(drqn={"theta_terms": "pairs"}), progress=False, drqn_from=older)
 
 
 def test_bank_for_another_scenario_is_an_error(tiny_bank):

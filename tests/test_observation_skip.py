@@ -117,10 +117,12 @@ def test_predictor_skip_adds_the_last_observations_rows_to_both_hidden_layers(ti
 
 @pytest.fixture(scope="module", params=["shared", "members"])
 def skip_bank(request, tmp_path_factory, tiny):
-    """A short training with both skips and the DRQN's readout, of shared networks or of per-θ members."""
+    """A short training with both skips and the DRQN's readout (and a shared DRQN's extra θ terms), of shared
+    networks or of per-θ members."""
     out = tmp_path_factory.mktemp(f"skip_bank_{request.param}") / "bank"
     overrides = networks(request.param)
-    overrides["drqn"] |= {"observation_skip": True, "observation_readout": True, "iterations": 4, "extra_rounds": 0}
+    overrides["drqn"] |= {"observation_skip": True, "observation_readout": True, "iterations": 4, "extra_rounds": 0,
+                          "theta_terms": "pairs+own"}
     overrides["predictor"] |= {"observation_skip": True, "steps": 4, "episodes": 4}
     config = preset("quick", seed=2, blind={"steps": 2, "episodes": 4}, schedule={"eval_episodes": 2}, **overrides)
     return train(tiny, out, config, progress=False)
@@ -134,6 +136,8 @@ def test_skip_bank_records_trains_and_loads_it(skip_bank, tiny, tmp_path):
         assert meta["architecture"][f"{network}_observation_skip"] is True
         assert meta["train_config"][network]["observation_skip"] is True
     assert meta["architecture"]["drqn_observation_readout"] is True
+    # the DRQN's extra θ terms: recorded for a shared DRQN (which reads them), not for per-θ members
+    assert meta["architecture"].get("drqn_theta_terms") == (["pairs", "own"] if "drqn_model" in meta["architecture"] else None)
     trained, bank = load_bank(skip_bank, tiny, as_trained=True), load_bank(skip_bank, tiny)
     for table in (trained.drqn.skip, trained.predictor.skip, trained.blind.skip, trained.drqn.readout):
         table = table.weight if hasattr(table, "weight") else table

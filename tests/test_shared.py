@@ -12,7 +12,7 @@ from torch import nn
 from inference.bank import META_FILE, BankError, load_bank
 from inference.methods import make_method
 from inference.models import NO_ACTION
-from inference.shared import SharedDRQN, SharedPredictor, theta_features
+from inference.shared import SharedDRQN, SharedPredictor, drqn_features, theta_features
 from inference.training import demonstrations, networks, preset, train
 from recorder import make_agent, parse_scenario, read, record
 
@@ -50,6 +50,38 @@ def test_theta_features_are_the_cells_one_hot(tiny):
         for (label, options), digit in zip(tiny.cells, tiny.theta_digits(theta), strict=True):
             assert f[theta, offset + digit] == 1 and options[digit] == tiny.theta_cells(theta)[label]
             offset += len(options)
+
+
+def test_drqn_theta_terms_add_pairs_of_cells_and_theta_itself(tiny):
+    """``pairs`` appends, for each pair of cells, the products of their non-first options' indicators (tiny:
+    a three-option cell and a two-option one, so 2 · 1 columns); ``own`` appends θ's one-hot; the terms come
+    in one order whatever order they are named in, and an unknown one is refused with the choices."""
+    base = theta_features(tiny)
+    assert torch.equal(drqn_features(tiny), base) and torch.equal(drqn_features(tiny, ""), base)
+    pairs = drqn_features(tiny, "pairs")
+    assert pairs.shape == (tiny.n_theta, base.shape[1] + 2) and torch.equal(pairs[:, :base.shape[1]], base)
+    for theta in range(tiny.n_theta):
+        first, second = tiny.theta_digits(theta)
+        assert pairs[theta, base.shape[1]:].tolist() == [float(first == 1 and second == 1), float(first == 2 and second == 1)]
+    both = drqn_features(tiny, "own+pairs")
+    assert torch.equal(both, drqn_features(tiny, ["pairs", "own"]))
+    assert torch.equal(both[:, pairs.shape[1]:], torch.eye(tiny.n_theta))
+    with pytest.raises(ValueError, match="pairs, own"):
+        drqn_features(tiny, "triples")
+    with pytest.raises(ValueError, match="pairs, own"):
+        preset("quick", drqn={"theta_terms": "pairs+triples"})
+    drqn = SharedDRQN(both, 7, 8, 6, seed=3, observation_skip=True)  # the terms are features like any other
+    z = torch.randint(0, 7, (tiny.n_theta, 2, 5), generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        for p in drqn.parameters():
+            p.copy_(torch.randn(p.shape, generator=torch.Generator().manual_seed(p.numel())))
+        q = drqn(z)[0]
+        assert torch.allclose(drqn.as_members()(z)[0], q, atol=1e-4)
+        blank = both.clone()
+        blank[:, pairs.shape[1]:] = 0  # the same weights without θ's own term: another Q
+        without = SharedDRQN(blank, 7, 8, 6, seed=3, observation_skip=True)
+        without.load_state_dict(drqn.state_dict())
+        assert not torch.allclose(without(z)[0], q, atol=1e-3)
 
 
 def test_shared_models_match_a_per_theta_reference_and_their_member_form(tiny):
@@ -179,6 +211,9 @@ def test_shared_bank_replays_through_percept_infer(shared_bank, tmp_path):
     ("drqn_model", "mixture", "architecture.drqn_model"),
     ("predictor_model", 3, "architecture.predictor_model"),
     ("theta_features", 99, "architecture.theta_features"),
+    ("drqn_theta_terms", ["triples"], "architecture.drqn_theta_terms"),
+    ("drqn_theta_terms", ["own", "pairs"], "architecture.drqn_theta_terms"),
+    ("drqn_theta_terms", [], "architecture.drqn_theta_terms"),
 ])
 def test_bad_shared_architecture_is_an_error(shared_bank, tmp_path, field, value, message):
     """A shared bank whose architecture record names an unknown kind of network or another number of

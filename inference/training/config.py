@@ -19,7 +19,7 @@ from recorder import Scenario
 
 from ..bank import LIKELIHOODS
 from ..models import DRQN_HIDDEN, HEAD_HIDDEN, PREDICTOR_HIDDEN
-from ..shared import MODELS, shared_architecture, theta_layers
+from ..shared import MODELS, shared_architecture, theta_layers, theta_terms
 from .explore import exploration_parts
 
 BLIND_AGENTS = ("explorer", "random", "planner")
@@ -42,6 +42,11 @@ class DRQNConfig:
     theta_weights: str = ""
     """layers of a shared DRQN whose weights θ enters (W_θ = W + Σ_f c_θf W_f, :mod:`inference.shared`),
     +-joined among lstm_input, lstm_recurrent, fc and q; "" none (θ in the biases only)"""
+    theta_terms: str = ""
+    """terms a shared DRQN adds to θ's features c_θ (:func:`~inference.shared.drqn_features`), +-joined among
+    pairs (the products of two cells' options) and own (a one-hot of θ itself); "" none, the one-hot of each
+    cell's option only. On ``nine`` (seed 0) learned / exact 0.592 (pairs) and 0.707 (own) against 0.800 and
+    0.738 for two draws without: not the default (docs/learned.md, "More of θ in the DRQN")"""
     dueling: bool = False
     """a shared DRQN's head as dueling streams (Wang et al. 2016), Q = V + A - mean_a A, folded into one q
     layer per θ when served: what any action's return teaches moves V, so an action seldom tried keeps a Q
@@ -271,6 +276,7 @@ class TrainConfig:
             if getattr(self.drqn, name) < 0:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
+        theta_terms(self.drqn.theta_terms)
         for group in ("drqn", "predictor"):
             theta_layers(group, getattr(self, group).theta_weights)
             if getattr(self, group).theta_batch < 0:
@@ -310,7 +316,7 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-ADDED_DRQN_FIELDS = {"observation_readout": False}
+ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": ""}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 
@@ -398,7 +404,7 @@ def architecture(scenario: Scenario, config: TrainConfig) -> dict[str, int]:
             "hidden": d.shared_hidden if d.model == "shared" else d.hidden,
             "head_hidden": config.head_hidden,
             "predictor_hidden": p.shared_hidden if p.model == "shared" else p.hidden,
-            **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights),
+            **shared_architecture(scenario, d.model, p.model, d.theta_weights, p.theta_weights, d.theta_terms),
             **({"drqn_dueling": True} if d.dueling and d.model == "shared" else {}),
             **({"drqn_observation_skip": True} if d.observation_skip else {}),
             **({"drqn_observation_readout": True} if d.observation_readout else {}),
