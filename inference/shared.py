@@ -569,7 +569,8 @@ def build_bank_models(architecture: dict, scenario: Scenario, seed: int = 0) -> 
     if "shared" in (drqn_kind, predictor_kind):
         features = theta_features(scenario)
         if drqn_kind == "shared":
-            drqn = SharedDRQN(drqn_features(scenario, a.get("drqn_theta_terms", ())), a["n_cells"], a["hidden"], a["head_hidden"], seed=seed,
+            drqn = SharedDRQN(drqn_features(scenario, a.get("drqn_theta_terms", ())), a["n_cells"], a["hidden"],
+                              a["head_hidden"], seed=seed,
                               theta_weights=a.get("drqn_theta_weights", ()), dueling=a.get("drqn_dueling", False),
                               observation_skip=a.get("drqn_observation_skip", False),
                               observation_readout=a.get("drqn_observation_readout", False))
