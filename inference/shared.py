@@ -66,11 +66,16 @@ def theta_layers(network: str, spec: str | list | tuple) -> tuple[str, ...]:
     """The layers of a shared ``network`` (drqn or predictor) named by ``spec`` (a +-joined string such as
     ``categorical+end``, or a list; "" or [] none) whose weights are θ-conditioned, in the network's order;
     a ValueError for a name it does not have."""
+    return _named_subset(spec, THETA_LAYERS[network], f"{network} theta_weights")
+
+
+def _named_subset(spec: str | list | tuple, known: tuple[str, ...], what: str) -> tuple[str, ...]:
+    """The names in ``spec`` (+-joined or a list; "" none) in ``known``'s order; a ValueError naming ``what``
+    for a name not in ``known``."""
     names = [x for x in spec.split("+") if x] if isinstance(spec, str) else list(spec)
-    known = THETA_LAYERS[network]
     for name in names:
         if not isinstance(name, str) or name not in known:
-            raise ValueError(f"{network} theta_weights: {name!r} is not one of {', '.join(known)}")
+            raise ValueError(f"{what}: {name!r} is not one of {', '.join(known)}")
     return tuple(x for x in known if x in names)
 
 
@@ -91,11 +96,7 @@ configuration: parameters then grow with Θ, the cost of a step hardly)"""
 def theta_terms(spec: str | list | tuple) -> tuple[str, ...]:
     """The extra terms named by ``spec`` (+-joined or a list; "" none), in :data:`THETA_TERMS`' order; a
     ValueError for a name it does not have."""
-    names = [x for x in spec.split("+") if x] if isinstance(spec, str) else list(spec)
-    for name in names:
-        if not isinstance(name, str) or name not in THETA_TERMS:
-            raise ValueError(f"drqn theta_terms: {name!r} is not one of {', '.join(THETA_TERMS)}")
-    return tuple(x for x in THETA_TERMS if x in names)
+    return _named_subset(spec, THETA_TERMS, "drqn theta_terms")
 
 
 def drqn_features(scenario: Scenario, terms: str | list | tuple = ()) -> torch.Tensor:
