@@ -33,11 +33,15 @@ def planner_recordings(scenario, episodes: int, seed: int) -> list:
         return [read(p) for p in paths]
 
 
-def diagnostic_parser(doc: str) -> argparse.ArgumentParser:
-    """The options of the behaviour diagnostics: scenario, bank, planner recordings per θ, seed."""
+def diagnostic_parser(doc: str, banks: bool = False) -> argparse.ArgumentParser:
+    """The options of the behaviour diagnostics: scenario, bank (several, required, where ``banks``), planner
+    recordings per θ, seed."""
     parser = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenario", default="rescue")
-    parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
+    if banks:
+        parser.add_argument("--bank", nargs="+", required=True, help="two or more bank folders of the scenario")
+    else:
+        parser.add_argument("--bank", default=None, help="bank folder (default: the shipped one)")
     parser.add_argument("--episodes", type=int, default=5, help="planner recordings per θ")
     parser.add_argument("--seed", type=int, default=20251213, help="recording seed (unused in training)")
     return parser

@@ -101,3 +101,28 @@ def test_behaviour_swap_rebuilds_the_learned_method_and_its_uniform_variant(resc
     assert np.isclose(r["predictor-uniform"], r["exact-blind"], rtol=1e-4)
     assert abs(r["factorised"] / r["exact"] - 1) < 0.01  # eq. (13) with both halves exact: measured 0.999
     assert r["sharp"] > r["learned"]  # the exact rows where they differ from θ*'s help
+
+
+def test_behaviour_ensemble_averages_q_geometrically_and_pi_as_a_mixture(rescue, rescue_recordings):
+    """benchmarks/behaviour_ensemble.py: the geometric average of the shipped bank's π at η 2 and η 6 is its
+    π at η 4 (softmax of the averaged η Q), so the posteriors match the learned method at η 4; the mixture of
+    one bank with itself is that bank; and the mixture of the two η is another policy (its posteriors differ
+    from η 4's and η 2's)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from behaviour_ensemble import Averaged
+    from inference import run_batch
+    from inference.methods import make_method
+    from recorder import read
+
+    blind = [read(p).without_ground_truth() for p in rescue_recordings]
+
+    def posteriors(method):
+        return np.concatenate([t.posterior for t in run_batch(method, blind)])
+
+    low, mid, high = (make_method("learned", rescue, eta=e) for e in (2.0, 4.0, 6.0))
+    assert np.allclose(posteriors(Averaged([low, high], "geometric")), posteriors(mid), atol=1e-5)
+    assert np.allclose(posteriors(Averaged([mid, mid], "mixture")), posteriors(mid), atol=1e-6)
+    mixed = posteriors(Averaged([low, high], "mixture"))
+    assert not np.allclose(mixed, posteriors(mid), atol=1e-3) and not np.allclose(mixed, posteriors(low), atol=1e-3)
