@@ -79,6 +79,15 @@ def _named_subset(spec: str | list | tuple, known: tuple[str, ...], what: str) -
     return tuple(x for x in known if x in names)
 
 
+def _is_named_list(value, known: tuple[str, ...]) -> bool:
+    """Whether a bank's record ``value`` is a non-empty list of distinct names among ``known``, in its order (what
+    :func:`_named_subset` returns for it)."""
+    try:
+        return isinstance(value, list) and bool(value) and list(_named_subset(value, known, "")) == value
+    except ValueError:
+        return False
+
+
 def theta_features(scenario: Scenario) -> torch.Tensor:
     """c_θ of every configuration [Θ, C]: for each uncertain cell (ascending label), the one-hot of its
     option in θ (C = Σ options over the cells)."""
@@ -526,24 +535,12 @@ def check_architecture(architecture: dict, scenario: Scenario, meta_path: Path, 
                         f"{', '.join(MODELS)}")
     for network, kind in zip(("drqn", "predictor"), model_kinds(architecture), strict=True):
         key = f"{network}_theta_weights"
-        if key in architecture:
-            value = architecture[key]
-            try:
-                ok = kind == "shared" and isinstance(value, list) and bool(value) \
-                    and list(theta_layers(network, value)) == value
-            except ValueError:
-                ok = False
-            if not ok:
-                raise error(f"{meta_path}: field 'architecture.{key}' is {value!r}, expected a non-empty list of distinct layers "
-                            f"of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
+        if key in architecture and not (kind == "shared" and _is_named_list(architecture[key], THETA_LAYERS[network])):
+            raise error(f"{meta_path}: field 'architecture.{key}' is {architecture[key]!r}, expected a non-empty list of "
+                        f"distinct layers of a shared {network} in order, among {', '.join(THETA_LAYERS[network])}")
     if "drqn_theta_terms" in architecture:
         value = architecture["drqn_theta_terms"]
-        try:
-            ok = model_kinds(architecture)[0] == "shared" and isinstance(value, list) and bool(value) \
-                and list(theta_terms(value)) == value
-        except ValueError:
-            ok = False
-        if not ok:
+        if not (model_kinds(architecture)[0] == "shared" and _is_named_list(value, THETA_TERMS)):
             raise error(f"{meta_path}: field 'architecture.drqn_theta_terms' is {value!r}, expected a non-empty list of "
                         f"distinct terms of a shared drqn in order, among {', '.join(THETA_TERMS)} (absent: none)")
     if "drqn_dueling" in architecture and (architecture["drqn_dueling"] is not True
