@@ -19,10 +19,9 @@ Usage: python benchmarks/behaviour_ensemble.py --scenario FILE --bank DIR DIR [D
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
+from behaviour_swap import with_pi
 from inference import run_batch
 from inference.methods import make_method
 from learned_quality import diagnostic_parser, p_true_scores, planner_recordings, ratio_text
@@ -54,8 +53,7 @@ class Averaged:
             p /= p.sum(axis=-1, keepdims=True)
         else:
             p = probs.mean(axis=0)
-        first = replace(states[0], log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2))  # [Θ, R, A]
-        return (first, *states[1:])
+        return (with_pi(states[0], p), *states[1:])
 
     def start(self, z0):
         out = [m.start(z0) for m in self.methods]

@@ -49,6 +49,12 @@ TIED, SHARP = 0.1, 0.3  # total variation from θ*'s exact next-action predictio
 PREDICTOR_ROWS = ("predictor", "factorised", "predictor-uniform")
 
 
+def with_pi(state, p: np.ndarray):
+    """The learned method's ``state`` with π_θ replaced by ``p`` [R, Θ, A] (the log π [Θ, R, A] that its next
+    eq. (13) step reads)."""
+    return replace(state, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2))
+
+
 class Swapped:
     """The learned method as a :class:`inference.engine.Method` whose π_θ rows ``rows`` [Θ] (bool) are the exact
     filter's next-action prediction, or π = 1/4 everywhere for ``rows`` None. The engine replays it as it
@@ -67,7 +73,7 @@ class Swapped:
             p = np.full_like(p, 0.25)
         elif self.exact is not None:
             p = np.where(self.rows[None, :, None], self.exact.action_probs(es), p)
-        return replace(ls, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2)), es, p  # log_pi [Θ, R, A]
+        return with_pi(ls, p), es, p
 
     def start(self, z0):
         ls, ll = self.learned.start(z0)
@@ -105,7 +111,7 @@ class Compared(Swapped):
             p = np.where(tv < TIED, pl[:, self.theta_star, None], pl)
         else:
             p = np.where(tv >= SHARP, pe, pl)
-        return replace(ls, log_pi=np.log(np.clip(p, 1e-30, None)).transpose(1, 0, 2)), es, p
+        return with_pi(ls, p), es, p
 
 
 class ExactPrediction:
