@@ -450,8 +450,8 @@ def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
         assert torch.equal(a, b)
     with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
         train(tiny, tmp_path / "w", config.replace(drqn={"observation_readout": True}), progress=False, drqn_from=older)
-    with pytest.raises(BankError, match="checkpoint.pt: field 'config.drqn'"):
-        train(tiny, tmp_path / "v", config.replace(drqn={"theta_terms": "pairs"}), progress=False, drqn_from=older)
+    with pytest.raises(ValueError, match="drqn.theta_terms is a shared DRQN's"):  # members: no θ terms to differ in
+        config.replace(drqn={"theta_terms": "pairs"})
 
 
 def test_bank_for_another_scenario_is_an_error(tiny_bank):

@@ -122,7 +122,7 @@ def skip_bank(request, tmp_path_factory, tiny):
     out = tmp_path_factory.mktemp(f"skip_bank_{request.param}") / "bank"
     overrides = networks(request.param)
     overrides["drqn"] |= {"observation_skip": True, "observation_readout": True, "iterations": 4, "extra_rounds": 0,
-                          "theta_terms": "pairs+own"}
+                          **({"theta_terms": "pairs+own"} if request.param == "shared" else {})}
     overrides["predictor"] |= {"observation_skip": True, "steps": 4, "episodes": 4}
     config = preset("quick", seed=2, blind={"steps": 2, "episodes": 4}, schedule={"eval_episodes": 2}, **overrides)
     return train(tiny, out, config, progress=False)
@@ -136,7 +136,7 @@ def test_skip_bank_records_trains_and_loads_it(skip_bank, tiny, tmp_path):
         assert meta["architecture"][f"{network}_observation_skip"] is True
         assert meta["train_config"][network]["observation_skip"] is True
     assert meta["architecture"]["drqn_observation_readout"] is True
-    # the DRQN's extra θ terms: recorded for a shared DRQN (which reads them), not for per-θ members
+    # the DRQN's extra θ terms: recorded for a shared DRQN (which reads them); per-θ members are refused them
     assert meta["architecture"].get("drqn_theta_terms") == (["pairs", "own"] if "drqn_model" in meta["architecture"] else None)
     trained, bank = load_bank(skip_bank, tiny, as_trained=True), load_bank(skip_bank, tiny)
     for table in (trained.drqn.skip, trained.predictor.skip, trained.blind.skip, trained.drqn.readout):

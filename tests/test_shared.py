@@ -232,6 +232,14 @@ def test_unknown_networks_are_an_error():
         networks("pooled")
 
 
+@pytest.mark.parametrize("field, value", [("theta_weights", "q"), ("theta_terms", "pairs"), ("dueling", True)])
+def test_a_shared_drqns_options_are_refused_for_members(field, value):
+    """What only a shared DRQN has is refused with per-θ members, naming the field, not silently ignored."""
+    assert preset("quick", drqn={"model": "shared", field: value}).drqn.model == "shared"
+    with pytest.raises(ValueError, match=f"drqn.{field} is a shared DRQN's"):
+        preset("quick", drqn={"model": "members", field: value})
+
+
 def test_train_command_with_shared_networks(tmp_path):
     """`percept train --networks shared` writes a shared bank that `percept infer` can use."""
     from percept.cli import main

@@ -277,6 +277,12 @@ class TrainConfig:
                 raise ValueError(f"drqn.{name} must be non-negative")
         exploration_parts(self.drqn.exploration)
         theta_terms(self.drqn.theta_terms)
+        if self.drqn.model == "members":  # what only a shared DRQN has: refused, not silently ignored
+            for name, value in (("theta_weights", self.drqn.theta_weights), ("theta_terms", self.drqn.theta_terms),
+                                ("dueling", self.drqn.dueling)):
+                if value:
+                    raise ValueError(f"drqn.{name} is a shared DRQN's (drqn.model=shared); per-θ members "
+                                     f"(drqn.model=members) have no θ input to condition, got drqn.{name}={value!r}")
         for group in ("drqn", "predictor"):
             theta_layers(group, getattr(self, group).theta_weights)
             if getattr(self, group).theta_batch < 0:
