@@ -126,3 +126,43 @@ def test_behaviour_ensemble_averages_q_geometrically_and_pi_as_a_mixture(rescue,
     assert np.allclose(posteriors(Averaged([mid, mid], "mixture")), posteriors(mid), atol=1e-6)
     mixed = posteriors(Averaged([low, high], "mixture"))
     assert not np.allclose(mixed, posteriors(mid), atol=1e-3) and not np.allclose(mixed, posteriors(low), atol=1e-3)
+
+
+def test_behaviour_cells_scores_each_cells_neighbour_from_the_traces(rescue, rescue_recordings, tiny):
+    """benchmarks/behaviour_cells.py: every neighbour differs from its θ in its cell alone (a three-option
+    cell has two, each a permutation of Θ); on the shipped rescue bank a recording's evidence is the sum of
+    log π_θ*(a) - log π_θ'(a) over its steps, the alive steps a subset, the bands their split; the exact
+    filter's evidence for θ* is positive on every cell (its expectation is a KL divergence), and the
+    learned model, read on its own traces, scores as the exact one does on its."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from behaviour_cells import neighbours, cell_evidence
+    from inference import run_batch
+    from inference.methods import make_method
+    from recorder import read
+
+    digits = tiny.digits_table
+    pairs = neighbours(tiny)
+    assert [f for f, _ in pairs] == [f for f, r in enumerate(tiny.radices) for _ in range(r - 1)]
+    for f, other in pairs:
+        assert sorted(other) == list(range(tiny.n_theta))
+        changed = digits[other] != digits
+        assert changed[:, f].all() and not np.delete(changed, f, axis=1).any()
+
+    recordings = [read(p) for p in rescue_recordings]
+    blind = [r.without_ground_truth() for r in recordings]
+    traces = {name: run_batch(make_method(name, rescue), blind) for name in ("learned", "exact")}
+    r = cell_evidence(rescue, recordings, traces)
+    exact, learned = r["exact"], r["learned"]
+    rec, f = recordings[3], 0
+    a, th = np.asarray(rec.actions), rec.ground_truth.theta
+    p = traces["learned"][3].theta_action_probs[np.arange(len(a)), :, a]
+    other = neighbours(rescue)[f][1][th]
+    assert np.isclose(learned["evidence"][f, 3], np.sum(np.log(p[:, th] + 1e-12) - np.log(p[:, other] + 1e-12)))
+    assert np.allclose(learned["bands"].sum(1), learned["alive"]) and np.allclose(exact["bands"].sum(1), exact["alive"])
+    assert (exact["alive"].mean(1) > 0).all()  # measured 9-17 nats a recording on each cell (2 per θ)
+    assert (learned["alive"].mean(1) > 0).all()  # the shipped bank reads every cell (0.57-0.98 of exact)
+    assert (r["steps"].sum(1) <= sum(len(x.actions) for x in recordings)).all()
+    same = cell_evidence(rescue, recordings, {"learned": traces["exact"], "exact": traces["exact"]})
+    assert np.array_equal(same["learned"]["alive"], same["exact"]["alive"])
