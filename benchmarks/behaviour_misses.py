@@ -110,6 +110,10 @@ def main() -> None:
     for label, s in (("reading right, filter on it >= 0.9", right & on), ("reading right, filter on it < 0.9", right & ~on),
                      ("reading wrong, filter on it >= 0.9", ~right & on), ("reading wrong, filter on it < 0.9", ~right & ~on)):
         row(label, s)
+    tie = le > np.log(0.3)  # the person's own model gives the action at least 0.3
+    print(f"  of the {tie.sum()} steps where the exact π_θ* gives the person's action >= 0.3, the learned gives it "
+          f"< e^-3 at {np.mean(missed[tie]):.3f} and < e^-8 at {np.mean(lp[tie] < -8):.3f} (a tie or a sure choice "
+          f"the learned model takes as ruled out)")
     known = missed & right & on
     print(f"  at the {known.sum()} misses where the reading is right and the filter sure of it:")
     print(f"    DRQN's greedy action under θ* is the planner's likely action (> 0.5) under some θ': "
