@@ -33,14 +33,13 @@ ALIVE = np.log(0.01)  # a neighbour whose posterior odds against θ* are below t
 
 def neighbours(scenario) -> list[tuple[int, np.ndarray]]:
     """(cell f, [Θ] θ with f's option moved on by one of its other options) for every cell and other option."""
-    digits, radices = scenario.digits_table, np.asarray(scenario.radices)
-    scale = np.concatenate([[1], np.cumprod(radices)[:-1]])  # mixed radix, lowest label least significant
+    digits = scenario.digits_table
     out = []
-    for f, radix in enumerate(radices):
+    for f, radix in enumerate(scenario.radices):
         for shift in range(1, radix):
             moved = digits.copy()
             moved[:, f] = (moved[:, f] + shift) % radix
-            out.append((f, moved @ scale))
+            out.append((f, np.array([scenario.theta_index(tuple(d)) for d in moved])))
     return out
 
 
@@ -63,19 +62,19 @@ def cell_evidence(scenario, recordings, traces: dict, alive_from: str = "exact")
         a, th = np.asarray(rec.actions), rec.ground_truth.theta
         pos = np.asarray(rec.ground_truth.positions[: len(a)])
         dist = np.abs(pos[None] - where[:, None]).sum(-1)  # [F, K]
-        band = np.stack([(dist >= lo) & (dist <= (hi if hi is not None else dist.max())) for lo, hi in BANDS], 1)
+        band = np.stack([(dist >= lo) & (dist <= (np.inf if hi is None else hi)) for lo, hi in BANDS], 1)  # [F, bands, K]
         with np.errstate(divide="ignore"):
             log_post = np.log(traces[alive_from][r].posterior[: len(a)])  # [K, Θ] after z_0:k, before a_k
-        for name, tr in traces.items():
-            log_pi = np.log(tr[r].theta_action_probs[np.arange(len(a)), :, a] + 1e-12)  # [K, Θ] of the person's action
-            for f, other in pairs:
-                ev = (log_pi[:, th] - log_pi[:, other[th]]) / shifts[f, 0]  # [K]
-                alive = log_post[:, other[th]] - log_post[:, th] > ALIVE
+        log_pi = {name: np.log(tr[r].theta_action_probs[np.arange(len(a)), :, a] + 1e-12)  # [K, Θ] of the person's action
+                  for name, tr in traces.items()}
+        for f, other in pairs:
+            alive = log_post[:, other[th]] - log_post[:, th] > ALIVE  # [K]
+            steps[f] += (band[f] & alive).sum(-1)
+            for name, lp in log_pi.items():
+                ev = (lp[:, th] - lp[:, other[th]]) / shifts[f, 0]  # [K]
                 out[name]["evidence"][f, r] += ev.sum()
                 out[name]["alive"][f, r] += ev[alive].sum()
                 out[name]["bands"][f, :, r] += (band[f] & alive) @ ev
-                if name == alive_from:
-                    steps[f] += (band[f] & alive).sum(-1)
     return {**out, "steps": steps}
 
 
@@ -104,6 +103,7 @@ def main() -> None:
         print(f"  {label:>4} {'/'.join(options):20s} {learned['evidence'][f].mean():18.2f} {exact['evidence'][f].mean():7.2f} "
               f"{le.mean():15.2f} {ex.mean():7.2f} {ratio:6.2f} "
               f"{np.mean(le < 0):13.3f} {np.mean(ex < 0):6.3f}  {split}")
+
 
 if __name__ == "__main__":
     main()
