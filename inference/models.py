@@ -266,13 +266,15 @@ class DRQN(nn.Module):
         return torch.relu(x)
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
-                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+                steps: torch.Tensor | None = None, at: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
         """z [Θ, B, T] free-cell indices; returns (Q [Θ, B, T, A], state). ``steps`` [Θ, B] (the steps of
         each sequence that matter, see :class:`~inference.shared.SharedLSTM`): a per-θ ensemble computes
-        every step anyway, and returns no state (None), as a shared network does."""
+        every step anyway, and returns no state (None), as a shared network does. ``at`` [Θ, B, T]: the
+        cells the skip and the readout read instead of z (the true cells in training, ``drqn.skip_position``)."""
         h, state = self.lstm(z, state)
-        x = self.hidden_layer(h, z)
-        return with_readout(self.q(x), x, self.readout, z), (None if steps is not None else state)
+        at = z if at is None else at
+        x = self.hidden_layer(h, at)
+        return with_readout(self.q(x), x, self.readout, at), (None if steps is not None else state)
 
 
 

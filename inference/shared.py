@@ -368,11 +368,12 @@ class SharedDRQN(_Conditioned):
         self.readout = ObservationSkip(c, n_cells, head_hidden * N_ACTIONS) if observation_readout else None
 
     def forward(self, z: torch.Tensor, state: LSTMState | None = None,
-                steps: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
+                steps: torch.Tensor | None = None, at: torch.Tensor | None = None) -> tuple[torch.Tensor, LSTMState | None]:
         """z [Θ, B, T] free-cell indices of every θ in order; returns (Q [Θ, B, T, A], state). With
-        ``steps`` [Θ, B] the recurrence runs only each sequence's first ``steps`` (:class:`SharedLSTM`)."""
+        ``steps`` [Θ, B] the recurrence runs only each sequence's first ``steps`` (:class:`SharedLSTM`).
+        ``at`` [Θ, B, T]: the cells the skip and the readout read instead of z (``drqn.skip_position``)."""
         self._check(z)
-        return self._run(z, self._weights(), state, steps)
+        return self._run(z, self._weights(), state, steps, at)
 
     def _weights(self) -> dict:
         """Every layer's weights for the θ served now (what θ adds to them, formed once)."""
@@ -382,15 +383,17 @@ class SharedDRQN(_Conditioned):
                 | {name: part.table(f) for name, part in (("skip", self.skip), ("readout", self.readout))
                    if part is not None})
 
-    def _run(self, z: torch.Tensor, w: dict, state: LSTMState | None, steps: torch.Tensor | None = None):
+    def _run(self, z: torch.Tensor, w: dict, state: LSTMState | None, steps: torch.Tensor | None = None,
+             at: torch.Tensor | None = None):
         h, state = self.lstm.run(z, w["lstm"], state, steps)
+        at = z if at is None else at
         x = self.fc.apply_to(h, w["fc"])
         if self.skip is not None:
-            x = x + per_theta_lookup(w["skip"], z)
+            x = x + per_theta_lookup(w["skip"], at)
         x = torch.relu(x)
         q = self.q.apply_to(x, w["q"])
         if self.readout is not None:
-            q = with_readout(q, x, w["readout"], z)
+            q = with_readout(q, x, w["readout"], at)
         if self.v is not None:
             q = self.v.apply_to(x, w["v"]) + (q - q.mean(-1, keepdim=True))
         return q, state

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -58,6 +60,8 @@ def test_behaviour_fit_scores_the_drqn_against_the_planner(rescue):
     bank_like = type("B", (), {"drqn": PlannerQ(torch.from_numpy(q_star)), "eta": bank.eta})()
     same = behaviour_fit(rescue, bank_like, episodes=1, seed=5)
     assert same["argmax_agree"] == 1.0 and np.isclose(same["gap_drqn"], same["gap_planner"])
+    assert same["kl_right"] == pytest.approx(0, abs=1e-9) and same["kl_wrong"] == pytest.approx(0, abs=1e-9)
+    assert 0.0 < r["share_wrong"] < 0.5 and r["kl_right"] > 0 and r["kl_wrong"] > 0  # rescue: 1 - p_correct = 0.1
     assert np.isclose(same["log_pi_eta_x1"], same["log_pi_planner"])
 
 

@@ -355,6 +355,55 @@ def test_cross_restarts_replay_another_thetas_episode_where_it_is_one_of_theirs(
             assert episodes.length[t, j] > c or episodes.terminated[t, j]  # it went on in θ's maze
 
 
+@pytest.mark.parametrize("trusted", [False, True])
+def test_trusted_readings_collect_the_drqns_episodes_with_every_reading_right(tiny, tmp_path, trusted):
+    """With ``drqn.trusted_readings`` the DRQN explores a copy of the scenario whose readings are its positions
+    (the person model's view, recorder.agents), and only the DRQN: the run's scenario, which the per-θ check,
+    the predictors' data and the bank use, keeps its reading noise."""
+    from inference.training.pipeline import _Run
+    from recorder.agents import PlannerAgent
+
+    config = preset("quick", seed=3, drqn={"trusted_readings": trusted, "iterations": 2, "collect_episodes": 8})
+    run = _Run(tiny, tmp_path / "bank", config, progress=False)
+    run._iteration(0, at=0, length=2, rows=None, planner=PlannerAgent(tiny, tiny.eta))
+    stored = run.replay.take(np.tile(np.arange(8), (tiny.n_theta, 1)))
+    steps = np.arange(stored.z.shape[-1]) <= stored.length[..., None]
+    wrong = int(((stored.z != stored.pos) & steps).sum())
+    assert run.scenario is tiny and tiny.p_correct < 1
+    assert (wrong == 0) if trusted else (wrong > 0), wrong
+    assert run.explored.p_correct == (1.0 if trusted else tiny.p_correct)
+
+
+@pytest.mark.parametrize("model", ["shared", "members"])
+def test_skip_position_trains_the_skip_on_the_true_cells(tiny, tmp_path, model):
+    """With ``drqn.skip_position`` a learner step's TD loss is the one whose skips read the replayed episodes'
+    true cells, not their readings (which differ at some steps, so the two losses differ); a head that reads
+    no observation has nothing to move, and the option is refused there."""
+    from inference.training.pipeline import _Run
+    from inference.training.draws import MemberDraws
+    from inference.training.rl import td_loss
+    from recorder.agents import PlannerAgent
+
+    config = preset("quick", seed=3, drqn={"model": model, "skip_position": True, "iterations": 2,
+                                           "collect_episodes": 8, "success_share": 0.0})
+    run = _Run(tiny, tmp_path / "bank", config, progress=False)
+    run.replay.add(run.episodes(PlannerAgent(tiny, tiny.eta), 8, 0))
+    skip = run.drqn.skip if model == "members" else run.drqn.skip.weight
+    with torch.no_grad():
+        skip.normal_(generator=torch.Generator().manual_seed(0))
+    n = config.drqn.replay_batch
+    z, actions, rewards, length, terminated, pos, _ = run.replay.sample(n, MemberDraws(7, (1,), run.members), True)
+    assert ((z != pos) & (torch.arange(z.shape[-1]) <= length[..., None])).any()
+    batch = (z, actions, rewards, length, terminated)
+    on_pos, on_z = (td_loss(run.drqn, run.target, batch, tiny.gamma, config.drqn.lam, at).detach().numpy()
+                    for at in (pos, None))
+    assert not np.allclose(on_pos, on_z)
+    stepped = run.learner.step(run.replay, MemberDraws(7, (1,), run.members))
+    np.testing.assert_allclose(stepped, on_pos, rtol=1e-5)
+    with pytest.raises(ValueError, match="drqn.skip_position needs"):
+        preset("quick", drqn={"model": model, "skip_position": True, "observation_skip": False})
+
+
 def test_episodic_bonus_matches_a_loop():
     """The count bonus β N^(-1/2) of arriving in each state, and its episodic form (first visit in the
     episode only), equal a plain loop over the steps."""

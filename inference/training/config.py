@@ -135,6 +135,21 @@ class DRQNConfig:
     softmax(η Q_θ) at the bank's η, the behaviour model itself: an action near a tie is tried about as
     often as the person would try it) or greedy (argmax Q_θ: ε-greedy, the default before). On
     ``hundred`` learned / exact went 0.681 → 0.727 and 0.635 → 0.720 (seeds 0 / 1; docs/learned.md)"""
+    trusted_readings: bool = False
+    """collect the DRQN's episodes in the scenario with every reading correct (p_correct 1), so Q_θ learns
+    the return of acting on the reading as if it were the position (the person model of
+    :mod:`recorder.agents` acts by Q*_θ(z_k, m_k)) rather than the POMDP's optimum, which weighs a reading
+    against the history; the predictors, the per-θ check and inference keep the scenario's readings. On ``nine``
+    (seed 0) learned / exact 0.770 against the defaults' 0.800 / 0.738, and its π fits the person worse at right
+    readings too (it never saw a wrong one): not the default (docs/learned.md, "The reading the person trusts")"""
+    skip_position: bool = False
+    """in the TD loss the observation skip (and readout) read the simulator's true cell p_k instead of the
+    reading z_k (the LSTM still reads the readings; collecting and inference read z_k): Q_θ(h_k, p_k, ·)
+    learns the return of one who knows where they stand at every step, what the person model of
+    :mod:`recorder.agents` assumes of the reading it acts on, Q*_θ(z_k, m_k), where the POMDP's optimum
+    weighs a reading against the history. Needs ``observation_skip`` or ``observation_readout``. On ``nine``
+    learned / exact 0.772 / 0.729 (seeds 0 / 1) against the defaults' 0.757 mean, its π further from the person's
+    at wrong readings than the default's: not the default (docs/learned.md, "The reading the person trusts")"""
     eps_start: float = 0.3
     """ε, the collecting policy's share of uniform actions, at the start"""
     eps_end: float = 0.05
@@ -283,6 +298,9 @@ class TrainConfig:
                 if value:
                     raise ValueError(f"drqn.{name} is a shared DRQN's (drqn.model=shared); per-θ members "
                                      f"(drqn.model=members) have no θ input to condition, got drqn.{name}={value!r}")
+        if self.drqn.skip_position and not (self.drqn.observation_skip or self.drqn.observation_readout):
+            raise ValueError("drqn.skip_position needs a head that reads the observation (drqn.observation_skip or "
+                             "drqn.observation_readout), got neither")
         for group in ("drqn", "predictor"):
             theta_layers(group, getattr(self, group).theta_weights)
             if getattr(self, group).theta_batch < 0:
@@ -322,7 +340,7 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": ""}
+ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 

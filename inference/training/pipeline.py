@@ -88,6 +88,8 @@ class _Run:
         config = resolve(scenario, config)
         self.scenario, self.out, self.config, self.progress = scenario, out, config, progress
         self.members = check_members(scenario, members)
+        # the world the DRQN explores (see DRQNConfig.trusted_readings); every other phase reads the scenario's
+        self.explored = dataclasses.replace(scenario, p_correct=1.0) if config.drqn.trusted_readings else scenario
         self.whole = members is None  # else a part, for merge_parts
         n = len(self.members)
         self.resolved = resolved_config(scenario, config)
@@ -105,7 +107,8 @@ class _Run:
         self.fits = {"predictor": PredictorFit(self.predictor, config.predictor, config.predictor.steps, cells_rc),
                      "blind": PredictorFit(self.blind, config.predictor, config.blind.steps, cells_rc)}
         self.exploration = exploration_parts(config.drqn.exploration)
-        self.replay = EpisodeStore(n, config.drqn.replay_episodes, scenario.horizon, states=bool(self.exploration))
+        self.replay = EpisodeStore(n, config.drqn.replay_episodes, scenario.horizon,
+                                   states=bool(self.exploration) or config.drqn.skip_position)
         self.counts = VisitCounts(n, scenario.world.n_masks, scenario.world.n_free)
         self.max_cut = int(0.75 * scenario.horizon)  # a restart leaves at least a quarter of the horizon to explore
         self.archive = Archive(n, scenario.world.n_masks, scenario.world.n_free,
@@ -132,7 +135,7 @@ class _Run:
         return MemberDraws(self.config.seed, key, self._members(rows))
 
     def episodes(self, agent, n_per_theta: int, first: int, restart=None, rows: np.ndarray | None = None) -> Episodes:
-        return run_episodes(self.scenario, agent, n_per_theta, first, self.config.seed, restart, self._members(rows))
+        return run_episodes(self.explored, agent, n_per_theta, first, self.config.seed, restart, self._members(rows))
 
     def drqn_agent(self, rows: np.ndarray | None = None, **options) -> DrqnAgent:
         """The DRQN being trained as an agent (of the members at ``rows``, within their ``serving``)."""
@@ -415,7 +418,7 @@ class _Run:
         src = np.where(src == r[:, None], stored[(np.searchsorted(stored, src) + 1) % len(stored)], src)
         ep = self.replay.take((draws.random(k) * self.replay.size[src]).astype(np.int64), rows=src)
         flat = lambda x: x.reshape(len(r) * k, 1, *x.shape[2:])  # noqa: E731  one source episode per row of relabel
-        prefix, _ = relabel(self.scenario.world, self.scenario.reward_exit,
+        prefix, _ = relabel(self.explored.world, self.scenario.reward_exit,
                             Episodes(*(flat(getattr(ep, f.name)) for f in dataclasses.fields(Episodes))),
                             self.members[src].reshape(-1), np.repeat(self.members[r], k)[:, None, None])
         cut = np.minimum(prefix.length - prefix.terminated, self.max_cut).clip(min=0).reshape(len(r), k)

@@ -16,16 +16,17 @@ from .draws import MemberDraws
 from .episodes import EpisodeStore
 
 
-def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, lam: float) -> torch.Tensor:
+def td_loss(drqn: DRQN, target: DRQN, batch, gamma: float, lam: float, at: torch.Tensor | None = None) -> torch.Tensor:
     """Per-θ Huber loss [Θ] of Peng's Q(λ) returns on replayed whole episodes (rewards reach the start
     of an episode in one update); the bootstrap value is the target network's at the online argmax
-    (Double DQN), zero past a terminal state."""
+    (Double DQN), zero past a terminal state. ``at``: the cells both networks' skips read (see
+    ``DRQNConfig.skip_position``; default the readings)."""
     z, actions, rewards, length, terminated = batch
     t = actions.shape[-1]
     steps = length + 1  # z_0 .. z_length; later steps are padding (a shared network skips them)
-    q, _ = drqn(z, steps=steps)  # [Θ, B, T+1, A]
+    q, _ = drqn(z, steps=steps, at=at)  # [Θ, B, T+1, A]
     with torch.no_grad():
-        q_target, _ = target(z, steps=steps)
+        q_target, _ = target(z, steps=steps, at=at)
         v = q_target.gather(-1, q.detach().argmax(-1, keepdim=True))[..., 0]  # [Θ, B, T+1]
         y = peng_targets(v, rewards, length, terminated, gamma, lam)
     q_sa = q[:, :, :t].gather(-1, actions[..., None])[..., 0]  # [Θ, B, T]
@@ -70,14 +71,17 @@ class QLearner:
         state of the episodes (``pos``/``rescued`` [Θ, B, T+1]), added to the rewards."""
         n = self.config.replay_batch
         n_success = round(self.config.success_share * n)
-        if bonus is None:
+        at = None
+        if bonus is None and not self.config.skip_position:
             batch = replay.sample(n, draws, n_success=n_success, rows=rows)
         else:
             z, actions, rewards, length, terminated, pos, rescued = replay.sample(n, draws, True, n_success, rows)
-            valid = torch.arange(rewards.shape[-1]) < length[..., None]
-            rewards = rewards + torch.where(valid, bonus(pos, rescued), 0.0)
+            if bonus is not None:
+                valid = torch.arange(rewards.shape[-1]) < length[..., None]
+                rewards = rewards + torch.where(valid, bonus(pos, rescued), 0.0)
             batch = (z, actions, rewards, length, terminated)
-        per_theta = td_loss(self.drqn, self.target, batch, self.gamma, self.config.lam)
+            at = pos if self.config.skip_position else None
+        per_theta = td_loss(self.drqn, self.target, batch, self.gamma, self.config.lam, at)
         self.opt.zero_grad(set_to_none=True)
         per_theta.sum().backward()
         self.opt.step()
