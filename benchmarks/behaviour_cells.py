@@ -54,7 +54,7 @@ def cell_evidence(scenario, recordings, traces: dict, alive_from: str = "exact")
     pairs = neighbours(scenario)
     n_cells, n_rec = len(scenario.cells), len(recordings)
     where = np.array([scenario.cell_position(label) for label, _ in scenario.cells])  # [F, 2]
-    shifts = np.bincount([f for f, _ in pairs], minlength=n_cells)[:, None]
+    shifts = np.bincount([f for f, _ in pairs], minlength=n_cells)  # other options per cell
     out = {name: {"evidence": np.zeros((n_cells, n_rec)), "alive": np.zeros((n_cells, n_rec)),
                   "bands": np.zeros((n_cells, len(BANDS), n_rec))} for name in traces}
     steps = np.zeros((n_cells, len(BANDS)))
@@ -71,7 +71,7 @@ def cell_evidence(scenario, recordings, traces: dict, alive_from: str = "exact")
             alive = log_post[:, other[th]] - log_post[:, th] > ALIVE  # [K]
             steps[f] += (band[f] & alive).sum(-1)
             for name, lp in log_pi.items():
-                ev = (lp[:, th] - lp[:, other[th]]) / shifts[f, 0]  # [K]
+                ev = (lp[:, th] - lp[:, other[th]]) / shifts[f]  # [K]
                 out[name]["evidence"][f, r] += ev.sum()
                 out[name]["alive"][f, r] += ev[alive].sum()
                 out[name]["bands"][f, :, r] += (band[f] & alive) @ ev

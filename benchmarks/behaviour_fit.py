@@ -47,15 +47,15 @@ def behaviour_fit(scenario, bank, episodes: int, seed: int) -> dict:
     def log_pi(x, eta):
         return log_boltzmann(x, eta)[np.arange(len(actions)), actions]
 
-    out = {"steps": int(acted.sum()), "gap_drqn": gap(q), "gap_planner": gap(q_star),
-           "argmax_agree": float(np.mean(q.argmax(-1) == q_star.argmax(-1))),
+    agree = q.argmax(-1) == q_star.argmax(-1)
+    out = {"steps": int(acted.sum()), "gap_drqn": gap(q), "gap_planner": gap(q_star), "argmax_agree": float(agree.mean()),
            "log_pi_planner": float(log_pi(q_star, bank.eta).mean()), "share_wrong": float(np.mean(~right))}
     person, learned = log_boltzmann(q_star, bank.eta), log_boltzmann(q, bank.eta)
     kl = (np.exp(person) * (person - learned)).sum(-1)  # KL(person's π || learned π) per step
+    out["kl_share_wrong"] = float(kl[~right].sum() / max(kl.sum(), 1e-12))
     for name, where in (("right", right), ("wrong", ~right)):
-        out[f"kl_{name}"] = float(kl[where].mean()) if where.any() else float("nan")
-        out[f"argmax_agree_{name}"] = float(np.mean(q[where].argmax(-1) == q_star[where].argmax(-1))) if where.any() \
-            else float("nan")
+        out[f"kl_{name}"], out[f"argmax_agree_{name}"] = ((float(kl[where].mean()), float(agree[where].mean()))
+                                                          if where.any() else (float("nan"), float("nan")))
     for s in SCALES:
         lp = log_pi(q, s * bank.eta)
         out[f"log_pi_eta_x{s:g}"], out[f"share_below_e-3_eta_x{s:g}"] = float(lp.mean()), float(np.mean(lp < -3))
@@ -78,7 +78,7 @@ def main() -> None:
     print(f"  best actions agree: {r['argmax_agree']:.3f} (reading right {r['argmax_agree_right']:.3f}, "
           f"wrong {r['argmax_agree_wrong']:.3f})")
     print(f"  KL(planner's π || learned π) a step: reading right {r['kl_right']:.3f}, wrong {r['kl_wrong']:.3f} "
-          f"(wrong at {r['share_wrong']:.3f} of steps, {r['share_wrong'] * r['kl_wrong'] / max(1e-12, r['share_wrong'] * r['kl_wrong'] + (1 - r['share_wrong']) * r['kl_right']):.2f} of the KL)")
+          f"(wrong at {r['share_wrong']:.3f} of steps, {r['kl_share_wrong']:.2f} of the KL)")
     print(f"  mean log π(planner's action): planner's own {r['log_pi_planner']:.3f}; learned "
           + ", ".join(f"η×{s:g} {r[f'log_pi_eta_x{s:g}']:.3f} (< e^-3: {r[f'share_below_e-3_eta_x{s:g}']:.3f})"
                       for s in SCALES))
