@@ -51,16 +51,18 @@ class MemberInit:
 
 
 def _recur(gx: torch.Tensor, w_h: torch.Tensor, h: torch.Tensor, c: torch.Tensor, keep: bool,
-           active: Sequence[int] | None = None):
+           active: Sequence[int] | None = None, cells: bool = False):
     """The recurrence of :func:`lstm_recurrence` with autograd off: the outputs [G, T, N, H] and c_T,
     and with ``keep`` what the backward pass reads: the gate activations [G, T, N, 4H] (i, f, g, o
-    after their nonlinearities), the cell states and their tanh [G, T, N, H]. With ``active`` (rows
-    sorted, see :func:`lstm_recurrence`) step k computes only its first active[k] rows; the outputs of
-    the others are zero, and c_T is None."""
+    after their nonlinearities), the cell states and their tanh [G, T, N, H] (``cells``: the cell states
+    alone). With ``active`` (rows sorted, see :func:`lstm_recurrence`) step k computes only its first
+    active[k] rows; the outputs of the others are zero (their cell states too), and c_T is None."""
     g_, t, n, four = gx.shape
     hd = four // 4
-    hs = gx.new_empty(g_, t, n, hd) if active is None else gx.new_zeros(g_, t, n, hd)  # rows past their end: 0
-    acts, cs, tcs = (gx.new_empty(g_, t, n, x) for x in (four, hd, hd)) if keep else (None, None, None)
+    past_end = (lambda *shape: gx.new_empty(*shape)) if active is None else (lambda *shape: gx.new_zeros(*shape))
+    hs = past_end(g_, t, n, hd)  # rows past their end: 0
+    acts, cs, tcs = (gx.new_empty(g_, t, n, four), past_end(g_, t, n, hd), gx.new_empty(g_, t, n, hd)) if keep else (
+        None, past_end(g_, t, n, hd) if cells else None, None)
     for k in range(t):
         m = n if active is None else active[k]
         if m == 0:
@@ -69,7 +71,8 @@ def _recur(gx: torch.Tensor, w_h: torch.Tensor, h: torch.Tensor, c: torch.Tensor
         g[..., :2 * hd].sigmoid_()
         g[..., 2 * hd: 3 * hd].tanh_()
         g[..., 3 * hd:].sigmoid_()
-        c = torch.mul(g[..., hd: 2 * hd], c[:, :m], out=cs[:, k, :m] if keep else None).addcmul_(g[..., :hd], g[..., 2 * hd: 3 * hd])
+        c = torch.mul(g[..., hd: 2 * hd], c[:, :m], out=cs[:, k, :m] if cs is not None else None).addcmul_(
+            g[..., :hd], g[..., 2 * hd: 3 * hd])
         tc = torch.tanh(c, out=tcs[:, k, :m] if keep else None)
         h = torch.mul(g[..., 3 * hd:], tc, out=hs[:, k, :m])
         if keep:
@@ -87,11 +90,12 @@ class _LSTMRecurrence(torch.autograd.Function):
         hs, c, acts, cs, tcs = _recur(gx, w_h, h0, c0, True, active)
         ctx.save_for_backward(w_h, h0, c0, hs, acts, cs, tcs)
         ctx.active = active
-        return hs, c
+        ctx.mark_non_differentiable(cs)
+        return hs, c, cs  # every step's cell state too (kept for the backward pass anyway), without a gradient
 
     @staticmethod
     @once_differentiable
-    def backward(ctx, d_hs, d_c):
+    def backward(ctx, d_hs, d_c, d_cs):
         w_h, h0, c0, hs, acts, cs, tcs = ctx.saved_tensors
         active = ctx.active
         g_, t, n, hd = hs.shape
@@ -177,11 +181,28 @@ def lstm_recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: t
         t, n = gx.shape[1], gx.shape[2]
         if len(active) != t or any(b > a for a, b in zip(active, active[1:])) or (t and not n >= active[0] >= active[-1] >= 0):
             raise ValueError(f"active must be {t} non-increasing row counts in [0, {n}]")
-    if torch.is_grad_enabled() and any(x.requires_grad for x in (gx, w_h, h0, c0)):
-        hs, c = _LSTMRecurrence.apply(gx, w_h, h0, c0, active)
-    else:
-        hs, c, *_ = _recur(gx, w_h, h0, c0, False, active)
+    hs, c, _ = _recurrence(gx, w_h, h0, c0, active)
     return hs.transpose(1, 2), (None if active is not None else (hs[:, -1], c))
+
+
+def _recurrence(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
+                active: list[int] | None, cells: bool = False):
+    """(outputs, c_T, every step's cell state or None) [G, T, N, ...]: with gradients through
+    :class:`_LSTMRecurrence` (which keeps the cell states whatever ``cells``), else :func:`_recur`."""
+    if torch.is_grad_enabled() and any(x.requires_grad for x in (gx, w_h, h0, c0)):
+        return _LSTMRecurrence.apply(gx, w_h, h0, c0, active)
+    hs, c, _, cs, _ = _recur(gx, w_h, h0, c0, False, active, cells)
+    return hs, c, cs
+
+
+def lstm_states(gx: torch.Tensor, w_h: torch.Tensor, h0: torch.Tensor, c0: torch.Tensor,
+                active: Sequence[int] | None = None) -> LSTMState:
+    """Every step's state of :func:`lstm_recurrence`: (h_1..h_T, c_1..c_T), each [G, N, T, H] (transposed
+    views), from which the recurrence can go on one step in any direction (the all-action targets of
+    ``drqn.branch_actions``). The outputs h carry gradients as :func:`lstm_recurrence`'s do; the cell
+    states never do. ``active`` as :func:`lstm_recurrence` takes it: rows past their active steps are zero."""
+    hs, _, cs = _recurrence(gx.contiguous(), w_h, h0, c0, None if active is None else [int(m) for m in active], True)
+    return hs.transpose(1, 2), cs.transpose(1, 2)
 
 
 def sorted_rows(steps: torch.Tensor, t: int) -> tuple[torch.Tensor, list[int]]:
@@ -222,6 +243,11 @@ class EnsembleLSTM(nn.Module):
         h, c = self.initial_state(z.shape[1]) if state is None else state
         gx = gate_inputs(z.transpose(1, 2), 0, self.w_x, self.bias[:, 0])  # [Θ, T, B, 4H]
         return lstm_recurrence(gx, self.w_h, h, c)
+
+    def states(self, z: torch.Tensor) -> LSTMState:
+        """Every step's state (h, c) [Θ, B, T, H] after z [Θ, B, T] from the zero state (see :func:`lstm_states`)."""
+        h, c = self.initial_state(z.shape[1])
+        return lstm_states(gate_inputs(z.transpose(1, 2), 0, self.w_x, self.bias[:, 0]), self.w_h, h, c)
 
 
 class EnsembleLinear(nn.Module):
@@ -272,9 +298,18 @@ class DRQN(nn.Module):
         every step anyway, and returns no state (None), as a shared network does. ``at`` [Θ, B, T]: the
         cells the skip and the readout read instead of z (the true cells in training, ``drqn.skip_position``)."""
         h, state = self.lstm(z, state)
-        at = z if at is None else at
+        return self.head(h, z if at is None else at), (None if steps is not None else state)
+
+    def head(self, h: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+        """Q [Θ, B, T, A] of LSTM outputs h [Θ, B, T, H] whose last observations are ``at`` [Θ, B, T]."""
         x = self.hidden_layer(h, at)
-        return with_readout(self.q(x), x, self.readout, at), (None if steps is not None else state)
+        return with_readout(self.q(x), x, self.readout, at)
+
+    def states(self, z: torch.Tensor, steps: torch.Tensor | None = None) -> LSTMState:
+        """The LSTM's state (h, c) [Θ, B, T, H] after each step of z [Θ, B, T] (gradients through h alone, see
+        :func:`lstm_states`; a per-θ ensemble computes every step whatever ``steps``): :meth:`head` of h is
+        :meth:`forward`'s Q."""
+        return self.lstm.states(z)
 
 
 

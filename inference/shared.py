@@ -49,8 +49,8 @@ from torch import nn
 
 from recorder import Scenario
 
-from .models import (DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, per_theta_lookup, sorted_rows,
-                     with_observation_rows, with_readout)
+from .models import (DRQN, N_ACTIONS, LSTMState, Predictor, gate_inputs, lstm_recurrence, lstm_states, per_theta_lookup,
+                     sorted_rows, with_observation_rows, with_readout)
 
 MODELS = ("members", "shared")
 """kinds of network: one per θ (an ensemble), or one shared by every θ, conditioned on θ's cells"""
@@ -199,6 +199,31 @@ class SharedLSTM(nn.Module):
         gx = gate_inputs(z.permute(2, 0, 1), 1, w_x, bias).reshape(1, t, n * b, 4 * hd)  # [1, T, Θ·B, 4H]
         out, (h, c) = lstm_recurrence(gx, self.w_h[None], h, c)  # one matmul per step for every θ
         return out.reshape(n, b, t, hd), (h.reshape(n, b, hd), c.reshape(n, b, hd))
+
+    def states(self, z: torch.Tensor, weights: tuple[torch.Tensor, torch.Tensor | None, torch.Tensor],
+               steps: torch.Tensor | None = None) -> LSTMState:
+        """Every step's state (h, c) [Θ, B, T, H] after z [Θ, B, T] from the zero state (gradients through h
+        alone, see :func:`~inference.models.lstm_states`; ``weights`` as :meth:`run` takes them; ``steps`` as
+        :meth:`forward`'s: the states after a sequence's steps are then zero, or the padding's with per-θ
+        recurrent weights)."""
+        n, b, t = z.shape
+        hd = self.hidden
+        w_x, w_h, bias = weights
+        if w_h is not None:
+            zero = self.w_h.new_zeros(n, b, hd)
+            return lstm_states(gate_inputs(z.transpose(1, 2), 0, w_x, bias), w_h, zero, zero)
+        zero = self.w_h.new_zeros(1, n * b, hd)
+        if steps is None:
+            gx = gate_inputs(z.permute(2, 0, 1), 1, w_x, bias).reshape(1, t, n * b, 4 * hd)
+            hs, cs = lstm_states(gx, self.w_h[None], zero, zero)
+            return hs.reshape(n, b, t, hd), cs.reshape(n, b, t, hd)
+        order, active = sorted_rows(steps.reshape(-1), t)  # as run: only the steps that matter
+        f = w_x.shape[-2]
+        rows = (torch.arange(n) * f).repeat_interleave(b)[order]
+        table = (w_x + bias[:, None]).reshape(n * f, 4 * hd)
+        gx = F.embedding(z.reshape(n * b, t)[order].T + rows, table)[None]
+        back = torch.argsort(order)
+        return tuple(x[:, back].reshape(n, b, t, hd) for x in lstm_states(gx, self.w_h[None], zero, zero, active))
 
     def member_state(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
         """The state dict of the equivalent :class:`~inference.models.EnsembleLSTM` of Θ members."""
@@ -386,7 +411,13 @@ class SharedDRQN(_Conditioned):
     def _run(self, z: torch.Tensor, w: dict, state: LSTMState | None, steps: torch.Tensor | None = None,
              at: torch.Tensor | None = None):
         h, state = self.lstm.run(z, w["lstm"], state, steps)
-        at = z if at is None else at
+        return self._head(h, z if at is None else at, w), state
+
+    def head(self, h: torch.Tensor, at: torch.Tensor) -> torch.Tensor:
+        """Q [Θ, B, T, A] of LSTM outputs h [Θ, B, T, H] (:meth:`states`) whose last observations are ``at``."""
+        return self._head(h, at, self._weights())
+
+    def _head(self, h: torch.Tensor, at: torch.Tensor, w: dict) -> torch.Tensor:
         x = self.fc.apply_to(h, w["fc"])
         if self.skip is not None:
             x = x + per_theta_lookup(w["skip"], at)
@@ -396,7 +427,13 @@ class SharedDRQN(_Conditioned):
             q = with_readout(q, x, w["readout"], at)
         if self.v is not None:
             q = self.v.apply_to(x, w["v"]) + (q - q.mean(-1, keepdim=True))
-        return q, state
+        return q
+
+    def states(self, z: torch.Tensor, steps: torch.Tensor | None = None) -> LSTMState:
+        """The LSTM's state (h, c) [Θ, B, T, H] after each step of z [Θ, B, T] (gradients through h alone;
+        ``steps`` as :meth:`forward` takes them): :meth:`head` of h is :meth:`forward`'s Q."""
+        self._check(z)
+        return self.lstm.states(z, self.lstm.weights(self.features), steps)
 
     def stepper(self):
         """:meth:`forward` for the θ served now with what θ adds to every layer formed once, not at every
