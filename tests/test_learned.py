@@ -1,5 +1,6 @@
 """The learned method: batched ensembles against a per-θ reference, model banks, training, inference."""
 
+import dataclasses
 import json
 import shutil
 import threading
@@ -402,6 +403,62 @@ def test_skip_position_trains_the_skip_on_the_true_cells(tiny, tmp_path, model):
     np.testing.assert_allclose(stepped, on_pos, rtol=1e-5)
     with pytest.raises(ValueError, match="drqn.skip_position needs"):
         preset("quick", drqn={"model": model, "skip_position": True, "observation_skip": False})
+
+
+@pytest.mark.parametrize("model", ["shared", "members"])
+def test_branch_actions_fit_the_untaken_actions_to_the_simulators_step(tiny, tmp_path, model):
+    """With ``drqn.branch_actions`` each branched step's untaken actions are fitted to r + γ Q_target(z_0..z_k,
+    z'), at the online argmax: the same loss as running both networks anew on every explicit history with
+    the branch's reading appended. In a maze with sure moves and readings the branches are the maze's own
+    next cells, and a learner step takes exactly that loss."""
+    from inference.training.draws import MemberDraws
+    from inference.training.pipeline import _Run
+    from inference.training.rl import branch_steps, simulate_branches, td_loss
+    from recorder.agents import PlannerAgent
+
+    sure = dataclasses.replace(tiny, p_intended=1.0, p_correct=1.0)
+    config = preset("quick", seed=3, drqn={"model": model, "branch_actions": True, "branch_steps": 3, "batch_episodes": 2,
+                                           "shared_batch_episodes": 2, "collect_episodes": 8, "success_share": 0.0,
+                                           "exploration": "none"})
+    run = _Run(sure, tmp_path / "bank", config, progress=False)
+    run.replay.add(run.episodes(PlannerAgent(sure, sure.eta), 8, 0))
+    n, k, gamma = config.drqn.replay_batch, 3, sure.gamma
+    draws = MemberDraws(7, (1,), run.members)
+    z, actions, rewards, length, terminated, pos, rescued = run.replay.sample(n, draws, True)
+    where = branch_steps(length, k, draws.random(n * k))
+    branches = simulate_branches(sure, run.members, where, pos, rescued, draws.random(n * k * 4 * 2))
+    world, theta = sure.world, torch.from_numpy(run.members)[:, None, None, None]
+    from_pos = pos.gather(2, where)[..., None]
+    assert (where < length[..., None]).all() and (where >= 0).all()
+    assert torch.equal(branches.at, torch.from_numpy(world.next_pos)[theta, from_pos, torch.arange(4)])
+    assert torch.equal(branches.z, branches.at)  # sure readings
+    moved = branches.at != from_pos
+    assert moved.any() and (~moved).any()  # some actions walk into a wall
+    batch = (z, actions, rewards, length, terminated)
+    with torch.no_grad():
+        got = td_loss(run.drqn, run.target, batch, gamma, config.drqn.lam, None, branches, 1.0)
+        plain = td_loss(run.drqn, run.target, batch, gamma, config.drqn.lam)
+        ref = torch.zeros(len(run.members))
+        count = torch.zeros(len(run.members))
+        for b in range(n):
+            for j in range(k):
+                for r in range(len(run.members)):
+                    step = int(where[r, b, j])
+                    for a in range(4):
+                        if a == int(actions[r, b, step]):
+                            continue
+                        seq = torch.cat([z[:, b, :step + 1], branches.z[:, b, j, a, None]], 1)[:, None]  # every θ
+                        q_on, _ = run.drqn(seq)
+                        q_tg, _ = run.target(seq)
+                        v = q_tg[r, 0, -1, q_on[r, 0, -1].argmax()]
+                        y = branches.rewards[r, b, j, a] + gamma * (0.0 if branches.terminated[r, b, j, a] else v)
+                        ref[r] += torch.nn.functional.smooth_l1_loss(q_on[r, 0, -2, a], y)
+                        count[r] += 1
+    torch.testing.assert_close(got, plain + ref / count, rtol=1e-4, atol=1e-6)
+    stepped = run.learner.step(run.replay, MemberDraws(7, (1,), run.members))
+    np.testing.assert_allclose(stepped, got.numpy(), rtol=1e-5)
+    with pytest.raises(ValueError, match="drqn.branch_steps"):
+        preset("quick", drqn={"branch_actions": True, "branch_steps": 0})
 
 
 def test_episodic_bonus_matches_a_loop():

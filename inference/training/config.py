@@ -150,6 +150,19 @@ class DRQNConfig:
     weighs a reading against the history. Needs ``observation_skip`` or ``observation_readout``. On ``nine``
     learned / exact 0.772 / 0.729 (seeds 0 / 1) against the defaults' 0.757 mean, its π further from the person's
     at wrong readings than the default's: not the default (docs/learned.md, "The reading the person trusts")"""
+    branch_actions: bool = False
+    """every replayed step also fits the Q of the actions not taken there, each to a one-step Double-DQN
+    target from the simulator reset to that step's true state (one draw of the move and the reading per
+    action, :func:`~inference.training.rl.simulate_branches`): the Q of an action the collecting policy seldom
+    takes, such as one of two equally short routes, then has a target of its own rather than what the network
+    carries over from the actions it takes. Still from reward alone (the simulator is the one the DRQN
+    explores, reset to states its own episodes reached). On ``nine`` greedy / planner min 0.907 / 0.933 (seeds
+    0 / 1) with no extra round, but learned / exact 0.657 / 0.621 against the defaults' 0.757 mean: a better
+    controller, a worse model of the person; not the default (docs/learned.md, "Every action's target")"""
+    branch_steps: int = 16
+    """steps of each replayed episode branched from (``branch_actions``; drawn uniformly among its steps)"""
+    branch_weight: float = 1.0
+    """weight of the untaken actions' loss beside the taken ones' (``branch_actions``)"""
     eps_start: float = 0.3
     """ε, the collecting policy's share of uniform actions, at the start"""
     eps_end: float = 0.05
@@ -311,6 +324,10 @@ class TrainConfig:
         if self.drqn.collect_policy not in COLLECT_POLICIES:
             raise ValueError(f"drqn.collect_policy must be {' or '.join(COLLECT_POLICIES)}, "
                              f"got {self.drqn.collect_policy!r}")
+        if self.drqn.branch_steps < 1:
+            raise ValueError(f"drqn.branch_steps must be at least 1, got {self.drqn.branch_steps}")
+        if self.drqn.branch_weight < 0:
+            raise ValueError(f"drqn.branch_weight must be non-negative, got {self.drqn.branch_weight}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:
@@ -340,7 +357,9 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False}
+ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
+                     "branch_actions": False, "branch_steps": 16,
+                     "branch_weight": 1.0}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 

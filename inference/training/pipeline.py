@@ -102,13 +102,13 @@ class _Run:
         else:
             self.drqn, self.predictor, self.blind = build_models(self.arch, seed=config.seed, members=self.members)
         self.target = copy.deepcopy(self.drqn).requires_grad_(False)
-        self.learner = QLearner(self.drqn, self.target, config.drqn, scenario.gamma)
+        self.learner = QLearner(self.drqn, self.target, config.drqn, scenario.gamma, self.explored, self.members)
         cells_rc = torch.from_numpy(scenario.world.cells_rc).float()
         self.fits = {"predictor": PredictorFit(self.predictor, config.predictor, config.predictor.steps, cells_rc),
                      "blind": PredictorFit(self.blind, config.predictor, config.blind.steps, cells_rc)}
         self.exploration = exploration_parts(config.drqn.exploration)
         self.replay = EpisodeStore(n, config.drqn.replay_episodes, scenario.horizon,
-                                   states=bool(self.exploration) or config.drqn.skip_position)
+                                   states=bool(self.exploration) or config.drqn.skip_position or config.drqn.branch_actions)
         self.counts = VisitCounts(n, scenario.world.n_masks, scenario.world.n_free)
         self.max_cut = int(0.75 * scenario.horizon)  # a restart leaves at least a quarter of the horizon to explore
         self.archive = Archive(n, scenario.world.n_masks, scenario.world.n_free,
