@@ -170,3 +170,28 @@ def test_behaviour_cells_scores_each_cells_neighbour_from_the_traces(rescue, res
     assert (r["steps"].sum(1) <= sum(len(x.actions) for x in recordings)).all()
     same = cell_evidence(rescue, recordings, {"learned": traces["exact"], "exact": traces["exact"]})
     assert np.array_equal(same["learned"]["alive"], same["exact"]["alive"])
+
+
+def test_behaviour_ceiling_fits_the_drqn_to_the_person_and_writes_a_bank(rescue, tmp_path):
+    """benchmarks/behaviour_ceiling.py fits the shipped rescue bank's DRQN to the planner's π* and writes a copy
+    that loads as a bank: the predictors are the source's bit for bit, the DRQN is changed, and on fresh planner
+    episodes its π gives the planner's actions a higher mean log-probability than the source's."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import torch
+
+    from behaviour_fit import behaviour_fit
+    from inference.bank import load_bank, shipped_bank
+
+    out = tmp_path / "taught"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    run = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "behaviour_ceiling.py"), "--bank", str(shipped_bank("rescue")),
+                          "--out", str(out), "--steps", "150", "--episodes", "4"], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    source, taught = load_bank(None, rescue), load_bank(out, rescue)
+    assert taught.meta["metrics"]["behaviour_ceiling"]["loss"] == "pi"
+    for a, b in zip(source.predictor.state_dict().values(), taught.predictor.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    assert any(not torch.equal(a, b) for a, b in zip(source.drqn.state_dict().values(), taught.drqn.state_dict().values()))
+    before, after = (behaviour_fit(rescue, bank, episodes=2, seed=11) for bank in (source, taught))
+    assert after["log_pi_eta_x1"] > before["log_pi_eta_x1"], (before["log_pi_eta_x1"], after["log_pi_eta_x1"])

@@ -982,3 +982,29 @@ def test_peng_targets_follow_the_backward_recursion(lam):
                 ref[k] = float(rewards[i, j, k]) + gamma * ((1 - lam) * float(v[i, j, k + 1]) + lam * ref[k + 1])
             assert np.allclose(y[i, j, :L].numpy(), ref, atol=1e-5), (i, j)
             assert torch.all(y[i, j, L:] == 0)
+
+
+@pytest.mark.parametrize("kind", ["members", "shared", "shared-recurrent"])
+def test_states_and_head_give_forwards_q_and_go_on_from_any_step(kind):
+    """DRQN.states + DRQN.head equal forward's Q on the steps that matter (and its gradients), the cell states
+    carry no gradient, and the recurrence continued one step from the state after step k gives forward's Q at k + 1."""
+    from inference.shared import SharedDRQN
+
+    torch.manual_seed(0)
+    z, steps = torch.randint(0, 10, (3, 5, 7)), torch.randint(1, 8, (3, 5))
+    net = {"members": lambda: DRQN(3, 10, 16, 8, observation_skip=True),
+           "shared": lambda: SharedDRQN(torch.randn(3, 4), 10, 16, 8, observation_skip=True),
+           "shared-recurrent": lambda: SharedDRQN(torch.randn(3, 4), 10, 16, 8, theta_weights="lstm_recurrent")}[kind]()
+    q, _ = net(z, steps=steps)
+    h, c = net.states(z, steps)
+    mask = (torch.arange(7) < steps[..., None])[..., None]
+    assert h.requires_grad and not c.requires_grad
+    torch.testing.assert_close(net.head(h, z) * mask, q * mask, rtol=0, atol=0)
+    grads = [torch.autograd.grad((x * mask).sum(), list(net.parameters()), allow_unused=True) for x in (q, net.head(h, z))]
+    for a, b in zip(*grads, strict=True):
+        assert (a is None) == (b is None) and (a is None or torch.equal(a, b))
+    with torch.no_grad():
+        full, _ = net(z)
+        h, c = net.states(z)
+        on, _ = net(z[:, :, 4:5], state=(h[:, :, 3].contiguous(), c[:, :, 3].contiguous()))
+    torch.testing.assert_close(on[:, :, 0], full[:, :, 4], rtol=0, atol=1e-6)
