@@ -1,6 +1,6 @@
 """Training curves of a model bank (``curves.parquet``) to rerun: one series per (metric, θ), on one
-``train_step`` timeline (a DRQN iteration or a predictor step, by phase: ``predictor`` on π_θ's
-trajectories, ``blind`` on the θ-blind explorer's)."""
+``train_step`` timeline (a DRQN iteration, a distillation step or a predictor step, by phase:
+``predictor`` on π_θ's trajectories, ``blind`` on the θ-blind explorer's)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import polars as pl
 
 TIMELINE = "train_step"
 METRICS = {"drqn": ("episode_return", "td_loss", "epsilon"),
+           "distill": ("distill_loss",),
            "predictor": ("predictor_ce", "predictor_mse", "predictor_end_bce"),
            "blind": ("predictor_ce", "predictor_mse", "predictor_end_bce")}
 

@@ -73,7 +73,7 @@ def test_quick_preset_trains_a_complete_bank(tiny_bank, tiny):
     import polars as pl
 
     curves = pl.read_parquet(tiny_bank / "curves.parquet")
-    assert set(curves["phase"]) == {"drqn", "predictor", "blind"} and set(curves["theta"]) == set(range(6))
+    assert set(curves["phase"]) == {"drqn", "distill", "predictor", "blind"} and set(curves["theta"]) == set(range(6))
 
 
 # the tiny maze with time to come back: its planner ends 86-98 % of episodes (tiny's 12 steps: under 13 %)
@@ -548,8 +548,10 @@ def test_predictors_refit_on_another_runs_drqn(tiny_bank, tiny, tmp_path):
     older = tmp_path / "older"
     shutil.copytree(tiny_bank, older)
     ck = torch.load(older / CHECKPOINT_FILE, weights_only=True)
-    for name in ADDED_DRQN_FIELDS:
-        del ck["config"]["drqn"][name]
+    for name, absent in ADDED_DRQN_FIELDS.items():
+        if ck["config"]["drqn"][name] == absent:  # the fields at the value their absence means (distill_steps is not)
+            del ck["config"]["drqn"][name]
+    assert "observation_readout" not in ck["config"]["drqn"] and ck["config"]["drqn"]["distill_steps"] == 200
     torch.save(ck, older / CHECKPOINT_FILE)
     adopted = load_bank(train(tiny, tmp_path / "adopted", config, progress=False, drqn_from=older), tiny)
     for a, b in zip(base.drqn.state_dict().values(), adopted.drqn.state_dict().values(), strict=True):
@@ -653,7 +655,8 @@ def test_train_command_smoke(tmp_path, capsys, monkeypatch):
     import rerun as rr
 
     paths = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream().to_chunks()}
-    for series in ("drqn/episode_return/theta00", "drqn/td_loss/theta05", "predictor/predictor_ce/theta03"):
+    for series in ("drqn/episode_return/theta00", "drqn/td_loss/theta05", "distill/distill_loss/theta01",
+                   "predictor/predictor_ce/theta03"):
         assert f"/training/{series}" in paths, series
     assert make_method("supervised", parse_scenario(TINY), bank=out).name == "supervised"
     # ... and it is the classifier that fitting it afterwards on the saved bank gives, bit for bit

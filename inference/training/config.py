@@ -163,6 +163,20 @@ class DRQNConfig:
     """steps of each replayed episode branched from (``branch_actions``; drawn uniformly among its steps)"""
     branch_weight: float = 1.0
     """weight of the untaken actions' loss beside the taken ones' (``branch_actions``)"""
+    distill_steps: int = 3000
+    """after Q-learning (and the per-θ check), fit the DRQN by this many steps of cross-entropy to softmax(η Q_emp),
+    Q_emp the value of the empirical MDP of its own replay over the simulator's true states (no planner), on
+    episodes of an agent acting by Q_emp at its readings and, from the second of ``distill_rounds``, of the DRQN's
+    own greedy episodes labelled by Q_emp (DAgger) (:mod:`.distill`; 0: off)"""
+    distill_rounds: int = 3
+    """rounds the distillation's steps split into; each after the first adds ``distill_episodes`` of the DRQN's
+    greedy episodes per θ to those it fits"""
+    distill_episodes: int = 16
+    """episodes per θ of the agent acting by Q_emp that the distillation fits on"""
+    distill_batch: int = 8
+    """episodes per θ per distillation step (a shared DRQN: of ``theta_batch`` θ per step)"""
+    distill_lr: float = 1e-3
+    """Adam learning rate of the distillation"""
     eps_start: float = 0.3
     """ε, the collecting policy's share of uniform actions, at the start"""
     eps_end: float = 0.05
@@ -328,6 +342,13 @@ class TrainConfig:
             raise ValueError(f"drqn.branch_steps must be at least 1, got {self.drqn.branch_steps}")
         if self.drqn.branch_weight < 0:
             raise ValueError(f"drqn.branch_weight must be non-negative, got {self.drqn.branch_weight}")
+        if self.drqn.distill_steps < 0:
+            raise ValueError(f"drqn.distill_steps must be non-negative, got {self.drqn.distill_steps}")
+        for name in ("distill_episodes", "distill_batch", "distill_rounds"):
+            if getattr(self.drqn, name) < 1:
+                raise ValueError(f"drqn.{name} must be at least 1, got {getattr(self.drqn, name)}")
+        if not self.drqn.distill_lr > 0:
+            raise ValueError(f"drqn.distill_lr must be positive, got {self.drqn.distill_lr}")
         if not 0.0 <= self.drqn.lam <= 1.0:
             raise ValueError(f"drqn.lam must be in [0, 1], got {self.drqn.lam}")
         if self.eta is not None and self.eta < 0:
@@ -349,7 +370,8 @@ class TrainConfig:
 
 PRESETS: dict[str, TrainConfig] = {
     "quick": TrainConfig(preset="quick",
-                         drqn=DRQNConfig(pretrain_steps=60, min_iterations=100, max_iterations=150, replay_episodes=200),
+                         drqn=DRQNConfig(pretrain_steps=60, min_iterations=100, max_iterations=150, replay_episodes=200,
+                                         distill_steps=200),
                          predictor=PredictorConfig(episodes=32, steps=60, batch=8),
                          blind=BlindConfig(episodes=32, steps=60),
                          schedule=Schedule(eval_episodes=8, checkpoint_every_s=20.0)),
@@ -359,7 +381,8 @@ PRESETS: dict[str, TrainConfig] = {
 
 ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
                      "branch_actions": False, "branch_steps": 16,
-                     "branch_weight": 1.0}
+                     "branch_weight": 1.0, "distill_steps": 0, "distill_rounds": 1, "distill_episodes": 16,
+                     "distill_batch": 8, "distill_lr": 1e-3}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 
@@ -533,8 +556,9 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
     extra = (f", then up to {d.extra_rounds} more {rounds} of {d.extra_round_iterations} for θ whose "
              f"greedy return is below {d.min_return_ratio:g} of the planner's" if d.extra_rounds else "")
     kind = {"shared": "shared", "members": "per-θ"}
+    distill = (f", distilled to its replay's empirical MDP in {d.distill_steps} steps" if d.distill_steps else "")
     return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "
-            f"({why}){extra}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")
+            f"({why}){extra}{distill}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")
 
 
 def resolved_config(scenario: Scenario, config: TrainConfig) -> dict:

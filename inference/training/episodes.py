@@ -23,7 +23,7 @@ from recorder.rollout import Prefix, simulate
 from .draws import MemberDraws
 
 # first episode index of each kind of training data
-PRETRAIN, COLLECT, DEMO, PREDICTOR, BLIND, EVAL, CHECK, CROSS = (k << 40 for k in range(1, 9))
+PRETRAIN, COLLECT, DEMO, PREDICTOR, BLIND, EVAL, CHECK, CROSS, DISTILL = (k << 40 for k in range(1, 10))
 ALIGN = 64
 """elements per member of a sampled batch's per-step tensors are a multiple of this (see :meth:`EpisodeStore.sample`)"""
 CHUNK_EPISODES = 64

@@ -3,7 +3,8 @@
 1. Behaviour model (II): the DRQN ensemble learns Q_θ(h, a) by ε-greedy Q-learning in the simulator
    under each θ from the scenario's rewards (:mod:`.rl`), with exploration by a count bonus and
    restarts from the frontier (:mod:`.explore`), optionally aided by planner episodes; then the per-θ
-   check gives θ whose greedy return falls short of the planner's more training.
+   check gives θ whose greedy return falls short of the planner's more training. Optionally (1b) the DRQN
+   is then distilled to the value of its own replay's empirical MDP (:mod:`.distill`).
 2. Prediction model (I): trajectories of π_θ(a | h) = softmax(η Q_θ(h, ·)) (eq. 8) train the
    predictor ensemble (:mod:`.prediction`).
 3. Behaviour-blind prediction model: the same losses on trajectories of a θ-blind agent (the
@@ -47,6 +48,7 @@ from .config import ADDED_DRQN_FIELDS, TrainConfig, architecture, data_episodes,
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts, relabel
+from .distill import TableAgent, empirical_q, policy_loss
 from .prediction import PredictorFit, predictor_losses
 from .rl import QLearner
 
@@ -55,7 +57,7 @@ CHECKPOINT_FILE = "checkpoint.pt"
 PART_FILE = "part.json"  # a part's metadata, beside its weights (see :func:`save_part`)
 CHECKPOINT_FORMAT = 3  # 2: per-θ draws and initial values (:mod:`.draws`); 3: per-θ replay fill, θ shares of shared
 # networks, the defaults of issue 10; a run of an earlier format cannot continue exactly
-PHASES = ("drqn", "predictor", "blind")
+PHASES = ("drqn", "distill", "predictor", "blind")
 
 
 def train(scenario: Scenario, out: Path, config: TrainConfig, resume: bool = False, progress: bool = True,
@@ -108,7 +110,8 @@ class _Run:
                      "blind": PredictorFit(self.blind, config.predictor, config.blind.steps, cells_rc)}
         self.exploration = exploration_parts(config.drqn.exploration)
         self.replay = EpisodeStore(n, config.drqn.replay_episodes, scenario.horizon,
-                                   states=bool(self.exploration) or config.drqn.skip_position or config.drqn.branch_actions)
+                                   states=bool(self.exploration) or config.drqn.skip_position or config.drqn.branch_actions
+                                   or config.drqn.distill_steps > 0)
         self.counts = VisitCounts(n, scenario.world.n_masks, scenario.world.n_free)
         self.max_cut = int(0.75 * scenario.horizon)  # a restart leaves at least a quarter of the horizon to explore
         self.archive = Archive(n, scenario.world.n_masks, scenario.world.n_free,
@@ -123,6 +126,9 @@ class _Run:
         self.pool: ThreadPoolExecutor | None = None  # with two torch threads: the threads beside the main one
         self.split: _Split | None = None  # a fit split in θ halves while it runs (see fit)
         self.drqn_source: dict | None = None  # where the DRQN came from when only the predictors are fitted
+        self.teacher_replay: dict | None = None  # the replay the distillation reads, where not the last one
+        self.distilled: np.ndarray | None = None  # per θ: the share of (state, action) pairs the distillation's
+        # empirical MDP had tried (phase 1b), once it has run
         self.supervised = False  # fit the supervised baseline's classifier too (see train)
 
     def _members(self, rows: np.ndarray | None) -> np.ndarray:
@@ -178,8 +184,9 @@ class _Run:
             module.load_state_dict(ck[name])
         self.replay.load_state_dict(ck["replay"])
         self.curves = {phase: {k: list(v.numpy()) for k, v in cols.items()} for phase, cols in ck["curves"].items()}
-        self.done = {phase: int(ck["done"][phase]) for phase in PHASES}
+        self.done = {phase: int(ck["done"].get(phase, 0)) for phase in PHASES}  # distill: 0 before it existed
         self.best = ck.get("best")
+        self.distilled = ck["distilled"].numpy() if "distilled" in ck else None
         self.elapsed0 = float(ck["elapsed_s"])
 
     def adopt_drqn(self, folder: Path) -> None:
@@ -201,6 +208,8 @@ class _Run:
         self.drqn.load_state_dict(ck["drqn"])
         self.target.load_state_dict(ck["target"])
         self.done["drqn"] = int(ck["done"]["drqn"])
+        self.done["distill"] = int(ck["done"].get("distill", 0))
+        self.distilled = ck["distilled"].numpy() if "distilled" in ck else None
         self.drqn_source = {"checkpoint": str(path), "seed": ck["config"].get("seed")}
 
     def _modules(self) -> dict:
@@ -231,6 +240,7 @@ class _Run:
                     "curves": {phase: {k: torch.as_tensor(np.stack(v)) for k, v in cols.items()}
                                for phase, cols in self.curves.items()},
                     **({"best": self.best} if self.best is not None else {}),
+                    **({"distilled": torch.as_tensor(self.distilled)} if self.distilled is not None else {}),
                     **{name: module.state_dict() for name, module in self._modules().items()}}, tmp)
         tmp.replace(self.out / CHECKPOINT_FILE)
         write_curves(self.out / CURVES_FILE, self.curves, self.members)
@@ -265,6 +275,7 @@ class _Run:
                 if pool is not None:
                     self.beside = beside = pool.submit(self.fit, "blind", blind_data, 6, position=1)
                 self.train_drqn()
+                self.distill_drqn()
                 data = EpisodeStore(n, data_episodes(n, pcfg, pcfg.episodes), self.scenario.horizon)
                 data.fill(self.scenario, self.drqn_agent(eta=self.eta), E.PREDICTOR, self.config.seed, self.members)
                 if self.supervised and pool is not None:
@@ -288,6 +299,8 @@ class _Run:
                              members=self.members, per_theta_only=True)
         for name, d in (("predictor", data), ("blind", blind_data)):
             per_theta |= {f"{name}_{k}": v for k, v in self._held_losses(self.fits[name], d).items()}
+        if self.distilled is not None:
+            per_theta["distill_tried_share"] = self.distilled
         self.checkpoint(force=True)
         if not self.whole:
             save_part(self.out, self.scenario, self.members, (self.drqn, self.predictor, self.blind),
@@ -354,6 +367,58 @@ class _Run:
         self._iterate(0, cfg.iterations)
         self._fill_shortfall()
         self.drqn.eval().requires_grad_(False)
+
+    def distill_drqn(self) -> None:
+        """Phase 1b (``drqn.distill_steps``, :mod:`.distill`): fit the DRQN by cross-entropy to softmax(η Q_emp),
+        Q_emp solved from the empirical MDP of its replay's true states (no planner), on episodes of the scenario
+        (its readings) by an agent acting by Q_emp. Runs whole or not at all: a run stopped inside it does it
+        again from the DRQN of phase 1."""
+        cfg = self.config.drqn
+        if cfg.distill_steps == 0 or self.done["distill"] >= cfg.distill_steps:
+            return
+        q_emp = empirical_q(self.explored, self.replay if self.teacher_replay is None else self.teacher_replay)
+        n = len(self.members)
+        q_table, theta = torch.from_numpy(q_emp).float(), torch.arange(n)[:, None, None]
+        pool = {"z": [], "teacher": [], "length": []}  # episodes per θ, the teacher's Q at each step
+
+        def add(agent, round_: int) -> None:
+            ep = run_episodes(self.scenario, agent, cfg.distill_episodes, E.DISTILL + round_ * cfg.distill_episodes,
+                              self.config.seed, members=self.members)
+            z = torch.from_numpy(ep.z).long()
+            pool["z"].append(z)
+            pool["teacher"].append(q_table[theta, torch.from_numpy(ep.rescued).long(), z])
+            pool["length"].append(torch.from_numpy(ep.length).long())
+
+        add(TableAgent(q_emp, self.eta, self.members), 0)
+        drqn = self.drqn.train().requires_grad_(True)
+        opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
+        per_round = -(-cfg.distill_steps // cfg.distill_rounds)
+        with self._bar(cfg.distill_steps, 0, "drqn distill", "step") as bar:
+            for step in range(cfg.distill_steps):
+                if step and step % per_round == 0:  # DAgger: the student's own greedy episodes, the teacher's labels
+                    drqn.eval().requires_grad_(False)
+                    add(self.drqn_agent(mode="greedy"), step // per_round)
+                    drqn.train().requires_grad_(True)
+                    z, teacher, length = (torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
+                elif step == 0:
+                    z, teacher, length = pool["z"][0], pool["teacher"][0], pool["length"][0]
+                rows = self.rows(drqn, cfg.theta_batch, (10,), step)
+                r = torch.arange(n) if rows is None else torch.from_numpy(rows)
+                idx = torch.from_numpy(self.draws(10, step, rows=rows).integers(z.shape[1], cfg.distill_batch))
+                zb, tb, lb = z[r[:, None], idx], teacher[r[:, None], idx], length[r[:, None], idx]
+                with serving((drqn,), rows):
+                    q, _ = drqn(zb, steps=lb + 1)
+                loss = policy_loss(q, tb, lb, self.eta)
+                opt.zero_grad(set_to_none=True)
+                loss.sum().backward()  # summed over θ: a member's step is the same trained in any group
+                opt.step()
+                self.log("distill", step=step, distill_loss=self._per_theta(loss.detach().double().numpy(), rows))
+                bar.update(1)
+                if step % 50 == 0:
+                    bar.set_postfix(ce=f"{loss.mean().item():.3f}")
+        self.drqn.eval().requires_grad_(False)
+        self.done["distill"] = cfg.distill_steps
+        self.distilled = np.isfinite(q_emp).reshape(n, -1).mean(1)
 
     def _iterate(self, origin: int, length: int) -> None:
         """Iterations ``origin`` .. ``origin + length - 1`` (resuming after the ones done), with the
@@ -447,6 +512,10 @@ class _Run:
         for r in range(cfg.extra_rounds):
             if (best["ratio"] >= cfg.min_return_ratio).all():
                 break
+            if cfg.distill_steps and not is_shared(self.drqn) and "replay" not in best:
+                # per-θ members: the distillation's teacher reads the replay of the main iterations, which a
+                # group whose θ all pass (and so skips these rounds) has too: the bank of any grouping
+                best["replay"] = {k: v.clone() for k, v in self.replay.state_dict().items()}
             self.best = best  # checkpointed with the round, so a resumed round compares against it
             self._iterate(cfg.iterations + r * n_extra, n_extra)
             ratio, now = self._greedy_ratio(), self._snapshot()
@@ -457,9 +526,11 @@ class _Run:
             better = (best["ratio"] < cfg.min_return_ratio) & (ratio > best["ratio"])
             best = {"ratio": torch.where(better, ratio, best["ratio"]),
                     **{k: {n: torch.where(better.view(-1, *[1] * (v.dim() - 1)), now[k][n], v)
-                           for n, v in best[k].items()} for k in ("drqn", "target")}}
+                           for n, v in best[k].items()} for k in ("drqn", "target")},
+                    **({"replay": best["replay"]} if "replay" in best else {})}
         self.drqn.load_state_dict(best["drqn"])
         self.target.load_state_dict(best["target"])
+        self.teacher_replay = best.get("replay")
         self.best = None
 
     def _snapshot(self) -> dict:
@@ -635,6 +706,8 @@ def summarise(per_theta: dict[str, np.ndarray], members: np.ndarray, min_return_
         out["planner_terminated_per_theta"] = np.round(per_theta["planner_terminated"], 4).tolist()
     if min_return_ratio is not None:
         out["short_thetas"] = [int(members[i]) for i in np.flatnonzero(ratio < min_return_ratio)]
+    if "distill_tried_share" in per_theta:  # phase 1b ran: how much of the true states its teacher had tried
+        out["distill_tried_share"] = float(np.mean(per_theta["distill_tried_share"]))
     for name, v in per_theta.items():
         if name.startswith(("predictor_", "blind_")):
             out[name] = float(np.mean(v))

@@ -1,0 +1,127 @@
+"""The distillation of the DRQN to its own replay's empirical MDP (inference.training.distill)."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from inference.bank import META_FILE, load_bank
+from inference.training import networks, preset, train
+from inference.training.distill import TableAgent, empirical_q, policy_loss
+from inference.training.episodes import EpisodeStore, run_episodes
+from recorder import make_agent
+from recorder.agents import PlannerAgent, planner_q
+
+
+def test_empirical_q_of_a_well_covered_replay_is_the_planners(tiny):
+    """The value of the empirical MDP of a replay equals the planner's Q* at every (state, action) the replay
+    tried, when moves are sure and long random episodes try every reachable pair (and only those are finite);
+    fewer episodes try fewer pairs. A store and its state_dict give the same Q, and a subset of its θ rows
+    their rows of it."""
+    sure = dataclasses.replace(tiny, p_intended=1.0, horizon=80)
+    ep = run_episodes(sure, make_agent("random", sure), 200, 0, 1)
+    store = EpisodeStore(sure.n_theta, 200, sure.horizon, states=True)
+    store.add(ep)
+    q, q_star = empirical_q(sure, store), planner_q(sure)
+    tried = np.isfinite(q)
+    assert 0.2 < tried.mean() < 1.0  # some (rescued set, cell) pairs are unreachable, or walls
+    np.testing.assert_allclose(q[tried], q_star[tried], atol=1e-5)
+    assert np.isfinite(q[:, 0, sure.world.start]).all()
+    np.testing.assert_array_equal(empirical_q(sure, store.state_dict()), q)
+    rows = {k: v[2:5] for k, v in store.state_dict().items()}  # a group of θ: the same Q, bit for bit
+    np.testing.assert_array_equal(empirical_q(sure, rows), q[2:5])
+    one = EpisodeStore(sure.n_theta, 1, sure.horizon, states=True)
+    one.add(ep)  # the last episode of each θ
+    assert np.isfinite(empirical_q(sure, one)).mean() < tried.mean()
+
+
+def test_empirical_q_of_noisy_moves_is_near_the_planners(tiny):
+    """With the scenario's noisy moves the frequencies converge to the transition model: at the start, tried
+    by every episode, the empirical Q is near Q*."""
+    ep = run_episodes(tiny, make_agent("random", tiny), 400, 0, 2)
+    store = EpisodeStore(tiny.n_theta, 400, tiny.horizon, states=True)
+    store.add(ep)
+    q, q_star = empirical_q(tiny, store), planner_q(tiny)
+    start = q[:, 0, tiny.world.start]
+    assert np.isfinite(start).all()
+    assert np.abs(start - q_star[:, 0, tiny.world.start]).max() < 0.25 * np.abs(q_star).max()
+
+
+def test_table_agent_never_takes_an_untried_action(tiny):
+    """The agent acts by softmax(η q) over the tried actions, uniformly where none was tried."""
+    n, m, f = tiny.n_theta, tiny.world.n_masks, tiny.world.n_free
+    q = np.full((n, m, f, 4), -np.inf)
+    q[..., 2] = 0.0  # only action 2 tried, except at one reading where nothing was
+    q[:, :, 0] = -np.inf
+    agent = TableAgent(q, tiny.eta, np.arange(n))
+    act = agent.begin(np.repeat(np.arange(n), 500))
+    z, rescued = np.ones(n * 500, dtype=np.int64), np.zeros(n * 500, dtype=np.int64)
+    u = np.random.default_rng(0).random(n * 500)
+    assert (act(z, rescued, u) == 2).all()
+    counts = np.bincount(act(np.zeros_like(z), rescued, u), minlength=4)
+    assert counts.min() > 0.2 * len(u)  # about a quarter each
+
+
+def test_policy_loss_is_least_at_the_teachers_policy():
+    """The cross-entropy to softmax(η q_teacher) over the steps it tried is least at q = q_teacher (the
+    teacher's entropy), and steps past the length or untried by the teacher do not count."""
+    g = torch.Generator().manual_seed(0)
+    teacher = torch.randn(3, 2, 5, 4, generator=g)
+    teacher[0, 0, 1, 3] = -torch.inf
+    teacher[1, 1, 2] = -torch.inf  # no action tried: left out
+    length = torch.tensor([[4, 2], [4, 4], [1, 3]])
+    at_teacher = policy_loss(teacher.nan_to_num(neginf=-30.0), teacher, length, 2.0)
+    other = policy_loss(teacher.nan_to_num(neginf=-30.0) + torch.randn(3, 2, 5, 4, generator=g), teacher, length, 2.0)
+    assert (at_teacher < other).all()
+    q = torch.randn(3, 2, 5, 4, generator=g)
+    moved = q.clone()
+    moved[:, :, 4] += 7.0  # past every length
+    moved[1, 1, 2] += 5.0  # where the teacher tried nothing
+    torch.testing.assert_close(policy_loss(moved, teacher, length, 2.0), policy_loss(q, teacher, length, 2.0))
+    moved[0, 0, 0, 1] += 1.0  # one action at an acted step (a shift of all four leaves π as it is)
+    assert not torch.allclose(policy_loss(moved, teacher, length, 2.0), policy_loss(q, teacher, length, 2.0))
+
+
+def _planner_ce(scenario, bank_path) -> float:
+    """The bank's π's cross-entropy to the planner's π on planner episodes (a fresh seed)."""
+    bank = load_bank(bank_path, scenario)
+    ep = run_episodes(scenario, PlannerAgent(scenario, bank.eta), 16, 0, 99)
+    z, length = torch.from_numpy(ep.z).long(), torch.from_numpy(ep.length).long()
+    teacher = torch.tensor(planner_q(scenario), dtype=torch.float32)[torch.arange(scenario.n_theta)[:, None, None],
+                                                            torch.from_numpy(ep.rescued).long(), z]
+    with torch.no_grad():
+        q, _ = bank.drqn(z, steps=length + 1)
+    return policy_loss(q, teacher, length, bank.eta).mean().item()
+
+
+@pytest.mark.parametrize("model", ["members", "shared"])
+def test_distillation_brings_the_drqns_policy_nearer_the_person(tiny, tmp_path, model):
+    """The quick preset distils (200 steps in 3 rounds): the distillation's loss falls, the bank records it,
+    and the DRQN's π is nearer the simulated person's (the planner's, never read in training) than the same
+    run's DRQN without it, whose curves have no distillation rows."""
+    base = preset("quick", seed=1, **networks(model))
+    assert base.drqn.distill_steps == 200 and base.drqn.distill_rounds == 3
+    plain = train(tiny, tmp_path / "plain", base.replace(drqn={"distill_steps": 0}), progress=False)
+    taught = train(tiny, tmp_path / "taught", base, progress=False)
+    meta = json.loads((taught / META_FILE).read_text())
+    assert meta["train_config"]["drqn"]["distill_steps"] == 200
+    assert 0.0 < meta["metrics"]["distill_tried_share"] < 1.0
+    assert "distill_tried_share" not in json.loads((plain / META_FILE).read_text())["metrics"]
+    import polars as pl
+
+    assert "distill" not in set(pl.read_parquet(plain / "curves.parquet")["phase"])
+    curve = pl.read_parquet(taught / "curves.parquet").filter(pl.col("phase") == "distill")
+    loss = curve.group_by("step").agg(pl.col("distill_loss").mean()).sort("step")["distill_loss"].to_numpy()
+    assert len(loss) == 200 and loss[-20:].mean() < loss[:20].mean()
+    before, after = _planner_ce(tiny, plain), _planner_ce(tiny, taught)
+    assert after < before, (before, after)
+
+
+def test_distill_config_is_checked():
+    for change, field in (({"distill_steps": -1}, "distill_steps"), ({"distill_batch": 0}, "distill_batch"),
+                          ({"distill_episodes": 0}, "distill_episodes"), ({"distill_lr": 0.0}, "distill_lr"),
+                          ({"distill_rounds": 0}, "distill_rounds")):
+        with pytest.raises(ValueError, match=f"drqn.{field}"):
+            preset("quick", drqn=change)
