@@ -7,10 +7,14 @@ The bank's DRQN (as trained, shared or per θ) is fitted further, by supervision
 softmax(η Q_θ(h_k)) to π*, what inference reads; ``--loss q``: the squared error of Q_θ(h_k) to Q*). The
 person acts on the rescued set m_k it knows; the DRQN sees only the readings, so even a perfect fit of this
 kind keeps what the readings leave unsure. The planner here is a teacher for a diagnostic, never part of
-the learned method. The fitted DRQN goes into a copy of the bank (its predictors kept), which
+the learned method. ``--teacher empirical`` fits to softmax(η Q_emp) instead, the value of the empirical MDP
+of the bank's own training replay (its checkpoint; :func:`inference.training.distill.empirical_q`), the
+teacher ``drqn.distill_steps`` trains with (along planner episodes here, to compare the two teachers alike).
+The fitted DRQN goes into a copy of the bank (its predictors kept), which
 ``learned_quality.py`` or ``shared_model.py``'s scoring reads like any bank.
 
-Usage: python benchmarks/behaviour_ceiling.py --scenario FILE --bank DIR --out DIR [--loss pi|q] [--steps 3000]
+Usage: python benchmarks/behaviour_ceiling.py --scenario FILE --bank DIR --out DIR [--loss pi|q] [--teacher planner|empirical]
+       [--steps 3000]
        [--episodes 16] [--seed 4242]
 then   python benchmarks/learned_quality.py --scenario FILE --bank OUT --episodes 1 --agents planner
 """
@@ -27,18 +31,21 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from inference.bank import META_FILE, WEIGHTS_FILE, ensembles, load_bank, read_model_files, write_model_files
+from inference.bank import (META_FILE, WEIGHTS_FILE, ensembles, load_bank, read_model_files, read_torch_checkpoint,
+                            write_model_files)
 from inference.shared import serving
+from inference.training.distill import empirical_q
 from inference.training.episodes import run_episodes
 from recorder import load_scenario
 from recorder.agents import PlannerAgent, planner_q
 
 
 def fit_to_person(scenario, bank, loss: str, steps: int, episodes: int, seed: int, theta_batch: int = 32,
-                  batch: int = 8, lr: float = 1e-3) -> list[float]:
-    """Fit ``bank.drqn`` (as trained) in place to the planner's policy; returns the loss every 100 steps."""
+                  batch: int = 8, lr: float = 1e-3, teacher: np.ndarray | None = None) -> list[float]:
+    """Fit ``bank.drqn`` (as trained) in place to the planner's policy (or to softmax(η ``teacher``), a Q
+    [Θ, M, F, A] read like the planner's at the reading and rescued set); returns the loss every 100 steps."""
     ep = run_episodes(scenario, PlannerAgent(scenario, bank.eta), episodes, 0, seed)
-    q_star = torch.tensor(planner_q(scenario), dtype=torch.float32)  # [Θ, M, F, A]
+    q_star = torch.tensor(planner_q(scenario) if teacher is None else teacher, dtype=torch.float32)  # [Θ, M, F, A]
     theta = torch.arange(scenario.n_theta)[:, None, None]
     z, rescued = torch.from_numpy(ep.z).long(), torch.from_numpy(ep.rescued).long()
     target = q_star[theta, rescued, z]  # [Θ, B, T+1, A]: the person's Q at its reading and rescued set
@@ -55,11 +62,13 @@ def fit_to_person(scenario, bank, loss: str, steps: int, episodes: int, seed: in
         zb, tb, lb = z[r[:, None], idx], target[r[:, None], idx], length[r[:, None], idx]
         with serving((drqn,), rows):
             q, _ = drqn(zb, steps=lb + 1)
-        valid = (torch.arange(zb.shape[-1]) < lb[..., None]).float()  # the acted steps
+        seen = torch.isfinite(tb)  # the teacher's tried actions (all of them for the planner's)
+        valid = ((torch.arange(zb.shape[-1]) < lb[..., None]) & seen.any(-1)).float()  # the acted steps
         if loss == "pi":
-            per = -(F.softmax(bank.eta * tb, -1) * F.log_softmax(bank.eta * q, -1)).sum(-1)
+            teach = F.softmax(bank.eta * tb.nan_to_num(neginf=-1e9), -1)
+            per = -(teach * F.log_softmax(bank.eta * q, -1)).sum(-1)
         else:
-            per = ((q - tb) ** 2).mean(-1)
+            per = torch.where(seen, (q - tb.nan_to_num(neginf=0.0)) ** 2, 0.0).sum(-1) / seen.sum(-1).clamp(min=1)
         value = (per * valid).sum() / valid.sum()
         opt.zero_grad(set_to_none=True)
         value.backward()
@@ -76,6 +85,9 @@ def main() -> None:
     parser.add_argument("--bank", required=True, help="bank folder whose DRQN is fitted (not changed)")
     parser.add_argument("--out", required=True, help="folder of the copy with the fitted DRQN")
     parser.add_argument("--loss", choices=("pi", "q"), default="pi")
+    parser.add_argument("--teacher", choices=("planner", "empirical"), default="planner",
+                        help="planner: the simulated person's own Q*; empirical: the Q of the empirical MDP of the "
+                             "bank's own training replay (its checkpoint.pt: true states and rewards, no planner)")
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--episodes", type=int, default=16, help="planner episodes per θ to fit on")
     parser.add_argument("--seed", type=int, default=4242, help="seed of those episodes and the batches")
@@ -85,8 +97,14 @@ def main() -> None:
     scenario = load_scenario(args.scenario)
     bank = load_bank(args.bank, scenario, as_trained=True)
     t0 = time.perf_counter()
-    log = fit_to_person(scenario, bank, args.loss, args.steps, args.episodes, args.seed)
-    print(f"{scenario.name}: fitted the DRQN of {args.bank} to the planner's {'π' if args.loss == 'pi' else 'Q'} "
+    teacher = None
+    if args.teacher == "empirical":
+        replay = read_torch_checkpoint(Path(args.bank) / "checkpoint.pt")["replay"]
+        teacher = empirical_q(scenario, replay)
+        print(f"empirical MDP of {args.bank}'s replay: {np.isfinite(teacher).mean():.3f} of (state, action) pairs "
+              f"tried; solved in {time.perf_counter() - t0:.0f} s")
+    log = fit_to_person(scenario, bank, args.loss, args.steps, args.episodes, args.seed, teacher=teacher)
+    print(f"{scenario.name}: fitted the DRQN of {args.bank} to the {args.teacher} {'π' if args.loss == 'pi' else 'Q'} "
           f"({args.steps} steps, {args.episodes} episodes per θ) in {time.perf_counter() - t0:.0f} s; "
           f"loss {log[0]:.4f} -> {log[-1]:.4f}")
     meta, tensors, _, _ = read_model_files(args.bank, WEIGHTS_FILE, META_FILE, scenario, (), "not a bank")
