@@ -171,6 +171,9 @@ class DRQNConfig:
     distill_rounds: int = 3
     """rounds the distillation's steps split into; each after the first adds ``distill_episodes`` of the DRQN's
     greedy episodes per θ to those it fits"""
+    distill_rollout: str = "greedy"
+    """how the DRQN acts in its DAgger rounds' episodes: ``greedy`` (argmax Q, the controller the per-θ check
+    measures) or ``boltzmann`` (softmax(η Q), the person model inference reads)"""
     distill_episodes: int = 16
     """episodes per θ of the agent acting by Q_emp that the distillation fits on"""
     distill_batch: int = 8
@@ -347,6 +350,8 @@ class TrainConfig:
         for name in ("distill_episodes", "distill_batch", "distill_rounds"):
             if getattr(self.drqn, name) < 1:
                 raise ValueError(f"drqn.{name} must be at least 1, got {getattr(self.drqn, name)}")
+        if self.drqn.distill_rollout not in ("greedy", "boltzmann"):
+            raise ValueError(f"drqn.distill_rollout must be greedy or boltzmann, got {self.drqn.distill_rollout!r}")
         if not self.drqn.distill_lr > 0:
             raise ValueError(f"drqn.distill_lr must be positive, got {self.drqn.distill_lr}")
         if not 0.0 <= self.drqn.lam <= 1.0:
@@ -381,7 +386,8 @@ PRESETS: dict[str, TrainConfig] = {
 
 ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
                      "branch_actions": False, "branch_steps": 16,
-                     "branch_weight": 1.0, "distill_steps": 0, "distill_rounds": 1, "distill_episodes": 16,
+                     "branch_weight": 1.0, "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy",
+                     "distill_episodes": 16,
                      "distill_batch": 8, "distill_lr": 1e-3}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""

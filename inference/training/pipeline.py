@@ -395,9 +395,9 @@ class _Run:
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
         with self._bar(cfg.distill_steps, 0, "drqn distill", "step") as bar:
             for step in range(cfg.distill_steps):
-                if step and step % per_round == 0:  # DAgger: the student's own greedy episodes, the teacher's labels
+                if step and step % per_round == 0:  # DAgger: the student's own episodes, the teacher's labels
                     drqn.eval().requires_grad_(False)
-                    add(self.drqn_agent(mode="greedy"), step // per_round)
+                    add(self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), step // per_round)
                     drqn.train().requires_grad_(True)
                     z, teacher, length = (torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
                 elif step == 0:
