@@ -34,7 +34,7 @@ from tqdm import tqdm
 from inference.bank import (META_FILE, WEIGHTS_FILE, ensembles, load_bank, read_model_files, read_torch_checkpoint,
                             write_model_files)
 from inference.shared import serving
-from inference.training.distill import empirical_q
+from inference.training.distill import empirical_q, teacher_pi
 from inference.training.episodes import run_episodes
 from recorder import load_scenario
 from recorder.agents import PlannerAgent, planner_q
@@ -65,8 +65,7 @@ def fit_to_person(scenario, bank, loss: str, steps: int, episodes: int, seed: in
         seen = torch.isfinite(tb)  # the teacher's tried actions (all of them for the planner's)
         valid = ((torch.arange(zb.shape[-1]) < lb[..., None]) & seen.any(-1)).float()  # the acted steps
         if loss == "pi":
-            teach = F.softmax(bank.eta * tb.nan_to_num(neginf=-1e9), -1)
-            per = -(teach * F.log_softmax(bank.eta * q, -1)).sum(-1)
+            per = -(teacher_pi(tb, bank.eta) * F.log_softmax(bank.eta * q, -1)).sum(-1)
         else:
             per = torch.where(seen, (q - tb.nan_to_num(neginf=0.0)) ** 2, 0.0).sum(-1) / seen.sum(-1).clamp(min=1)
         value = (per * valid).sum() / valid.sum()

@@ -350,8 +350,9 @@ class TrainConfig:
         for name in ("distill_episodes", "distill_batch", "distill_rounds"):
             if getattr(self.drqn, name) < 1:
                 raise ValueError(f"drqn.{name} must be at least 1, got {getattr(self.drqn, name)}")
-        if self.drqn.distill_rollout not in ("greedy", "boltzmann"):
-            raise ValueError(f"drqn.distill_rollout must be greedy or boltzmann, got {self.drqn.distill_rollout!r}")
+        if self.drqn.distill_rollout not in COLLECT_POLICIES:  # how the DRQN acts, as in collecting
+            raise ValueError(f"drqn.distill_rollout must be {' or '.join(COLLECT_POLICIES)}, "
+                             f"got {self.drqn.distill_rollout!r}")
         if not self.drqn.distill_lr > 0:
             raise ValueError(f"drqn.distill_lr must be positive, got {self.drqn.distill_lr}")
         if not 0.0 <= self.drqn.lam <= 1.0:
@@ -385,9 +386,8 @@ PRESETS: dict[str, TrainConfig] = {
 
 
 ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
-                     "branch_actions": False, "branch_steps": 16,
-                     "branch_weight": 1.0, "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy",
-                     "distill_episodes": 16,
+                     "branch_actions": False, "branch_steps": 16, "branch_weight": 1.0,
+                     "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy", "distill_episodes": 16,
                      "distill_batch": 8, "distill_lr": 1e-3}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""

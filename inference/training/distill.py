@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from recorder import Scenario
 from recorder.env import sample_categorical
 
-N_ACTIONS = 4
+from ..models import N_ACTIONS
 
 
 def empirical_q(scenario: Scenario, replay, tol: float = 1e-6, max_iter: int = 2000) -> np.ndarray:
@@ -52,20 +52,22 @@ def empirical_q(scenario: Scenario, replay, tol: float = 1e-6, max_iter: int = 2
     key, times = np.unique(sa * (n_s + 1) + s1, return_counts=True)
     key_sa, key_s1 = key // (n_s + 1), key % (n_s + 1)
     prob = times / count[key_sa]
+
+    def backup(v: np.ndarray) -> np.ndarray:  # Q [n_s, A] of the values v [n_s + 1]; -inf where untried
+        q = mean_r + scenario.gamma * np.bincount(key_sa, weights=prob * v[key_s1], minlength=n_s * a_n)
+        return np.where(known, q, -np.inf).reshape(n_s, a_n)
+
     v = np.zeros(n_s + 1)
     active = np.ones(n, dtype=bool)  # rows still iterating: each stops on its own change, whatever the others do
     for _ in range(max_iter):
-        q = mean_r + scenario.gamma * np.bincount(key_sa, weights=prob * v[key_s1], minlength=n_s * a_n)
-        q = np.where(known, q, -np.inf).reshape(n_s, a_n)
-        best = q.max(1)
+        best = backup(v).max(1)
         v_new = np.where(np.repeat(active, m_n * f_n), np.where(np.isfinite(best), best, 0.0), v[:-1])
         change = np.abs(v_new - v[:-1]).reshape(n, -1).max(1)
         v = np.append(v_new, 0.0)
         active &= change >= tol
         if not active.any():
             break
-    q = mean_r + scenario.gamma * np.bincount(key_sa, weights=prob * v[key_s1], minlength=n_s * a_n)
-    q = np.where(known, q, -np.inf)
+    q = backup(v)
     return q.reshape(n, m_n, f_n, a_n)
 
 

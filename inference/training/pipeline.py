@@ -389,7 +389,11 @@ class _Run:
             pool["teacher"].append(q_table[theta, torch.from_numpy(ep.rescued).long(), z])
             pool["length"].append(torch.from_numpy(ep.length).long())
 
+        def joined() -> tuple[torch.Tensor, ...]:
+            return tuple(torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
+
         add(TableAgent(q_emp, self.eta, self.members), 0)
+        z, teacher, length = joined()
         drqn = self.drqn.train().requires_grad_(True)
         opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
@@ -399,9 +403,7 @@ class _Run:
                     drqn.eval().requires_grad_(False)
                     add(self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), step // per_round)
                     drqn.train().requires_grad_(True)
-                    z, teacher, length = (torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
-                elif step == 0:
-                    z, teacher, length = pool["z"][0], pool["teacher"][0], pool["length"][0]
+                    z, teacher, length = joined()
                 rows = self.rows(drqn, cfg.theta_batch, (10,), step)
                 r = torch.arange(n) if rows is None else torch.from_numpy(rows)
                 idx = torch.from_numpy(self.draws(10, step, rows=rows).integers(z.shape[1], cfg.distill_batch))
@@ -419,6 +421,7 @@ class _Run:
         self.drqn.eval().requires_grad_(False)
         self.done["distill"] = cfg.distill_steps
         self.distilled = np.isfinite(q_emp).reshape(n, -1).mean(1)
+        self.teacher_replay = None  # read once: the copy of the main iterations' replay is no longer needed
 
     def _iterate(self, origin: int, length: int) -> None:
         """Iterations ``origin`` .. ``origin + length - 1`` (resuming after the ones done), with the
