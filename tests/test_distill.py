@@ -125,3 +125,62 @@ def test_distill_config_is_checked():
                           ({"distill_rounds": 0}, "distill_rounds"), ({"distill_rollout": "eps"}, "distill_rollout")):
         with pytest.raises(ValueError, match=f"drqn.{field}"):
             preset("quick", drqn=change)
+
+
+def _same_weights(a, b, name: str) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(getattr(a, name).state_dict().values(),
+                                                 getattr(b, name).state_dict().values(), strict=True))
+
+
+def test_phase_one_is_not_checked_again_once_it_has_ended(tiny_bank, tiny, tmp_path, monkeypatch):
+    """A run resumed after phase 1, or fitting only the predictors on another run's DRQN, keeps that DRQN as it
+    is: the per-θ check is not run again on the distilled DRQN, even where it would now find every θ short
+    (it trained the distilled DRQN further by reinforcement learning before, and the predictors on that)."""
+    import shutil
+
+    from inference.training import pipeline
+
+    calls = []
+
+    def short_then_met(self):  # every θ short, then every θ met after a round: the round's DRQN would be kept
+        calls.append(1)
+        return torch.full((len(self.members),), 0.0 if len(calls) == 1 else 1.0)
+
+    monkeypatch.setattr(pipeline._Run, "_greedy_ratio", short_then_met)
+    config = preset("quick", seed=1, **networks("members"))
+    base = load_bank(tiny_bank, tiny)
+    copy = tmp_path / "resumed"
+    shutil.copytree(tiny_bank, copy)
+    resumed = load_bank(train(tiny, copy, config, resume=True, progress=False), tiny)
+    adopted = load_bank(train(tiny, tmp_path / "adopted", config, progress=False, drqn_from=tiny_bank), tiny)
+    for bank in (resumed, adopted):
+        assert _same_weights(base, bank, "drqn")
+        assert _same_weights(base, bank, "predictor")
+    assert not calls
+
+
+def test_a_run_stopped_inside_the_distillation_resumes_to_the_same_bank(tiny_bank, tiny, tmp_path, monkeypatch):
+    """A checkpoint written inside the distillation (as a fit beside writes them) holds phase 1's DRQN and the
+    distillation's teacher replay: resumed from it, the run distils again and ends with the uninterrupted
+    run's bank, bit for bit."""
+    from inference.training import pipeline
+
+    log = pipeline._Run.log
+
+    def stop_inside(self, phase, **row):
+        log(self, phase, **row)
+        if phase == "distill" and row["step"] == 120:
+            self._save_checkpoint()
+            raise KeyboardInterrupt
+
+    config = preset("quick", seed=1, **networks("members"))
+    monkeypatch.setattr(pipeline._Run, "log", stop_inside)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny, tmp_path / "stopped", config, progress=False)
+    monkeypatch.setattr(pipeline._Run, "log", log)
+    ck = torch.load(tmp_path / "stopped" / pipeline.CHECKPOINT_FILE, weights_only=True)
+    assert ck["done"]["distill"] == 0 and ck["checked"]
+    again = load_bank(train(tiny, tmp_path / "stopped", config, resume=True, progress=False), tiny)
+    base = load_bank(tiny_bank, tiny)
+    for name in ("drqn", "predictor", "blind"):
+        assert _same_weights(base, again, name), name

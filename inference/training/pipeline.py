@@ -120,6 +120,8 @@ class _Run:
         self.done = {phase: 0 for phase in PHASES}  # iterations / steps finished per phase
         self.elapsed0 = 0.0
         self.best: dict | None = None  # during the per-θ check: the best version of every member so far
+        self.undistilled: dict | None = None  # phase 1's DRQN while the distillation changes it
+        self.checked = False  # phase 1 has ended (its per-θ check too): its DRQN is final, whatever a check says now
         self.t_start = self.last_ckpt = time.perf_counter()
         self.lock, self.stop = threading.Lock(), threading.Event()  # for a fit beside the others (see run)
         self.beside = None  # that fit's future while it runs
@@ -186,6 +188,9 @@ class _Run:
         self.curves = {phase: {k: list(v.numpy()) for k, v in cols.items()} for phase, cols in ck["curves"].items()}
         self.done = {phase: int(ck["done"].get(phase, 0)) for phase in PHASES}  # distill: 0 before it existed
         self.best = ck.get("best")
+        self.teacher_replay = ck.get("teacher_replay")  # between the per-θ check and the distillation's end
+        # written before the flag: phase 1 had ended where a later phase had begun
+        self.checked = bool(ck["checked"]) if "checked" in ck else bool(self.done["distill"] or self.done["predictor"])
         self.distilled = ck["distilled"].numpy() if "distilled" in ck else None
         self.elapsed0 = float(ck["elapsed_s"])
 
@@ -209,6 +214,7 @@ class _Run:
         self.target.load_state_dict(ck["target"])
         self.done["drqn"] = int(ck["done"]["drqn"])
         self.done["distill"] = int(ck["done"].get("distill", 0))
+        self.checked = True  # its phase 1 ended (checked above): the check is not run again on this DRQN
         self.distilled = ck["distilled"].numpy() if "distilled" in ck else None
         self.drqn_source = {"checkpoint": str(path), "seed": ck["config"].get("seed")}
 
@@ -234,14 +240,18 @@ class _Run:
             self.split.join()
         tmp = self.out / (CHECKPOINT_FILE + ".tmp")
         torch.save({"format": CHECKPOINT_FORMAT, "scenario_sha256": self.scenario.sha256, "config": self.resolved,
-                    "done": dict(self.done),
+                    "done": dict(self.done), "checked": self.checked,
                     "members": torch.as_tensor(self.members),
                     "elapsed_s": self.elapsed(), "replay": self.replay.state_dict(),
                     "curves": {phase: {k: torch.as_tensor(np.stack(v)) for k, v in cols.items()}
                                for phase, cols in self.curves.items()},
                     **({"best": self.best} if self.best is not None else {}),
+                    **({"teacher_replay": self.teacher_replay} if self.teacher_replay is not None else {}),
                     **({"distilled": torch.as_tensor(self.distilled)} if self.distilled is not None else {}),
-                    **{name: module.state_dict() for name, module in self._modules().items()}}, tmp)
+                    **{name: module.state_dict() for name, module in self._modules().items()},
+                    # inside the distillation (a fit beside checkpoints then): phase 1's DRQN, which a resumed run
+                    # distils again
+                    **({"drqn": self.undistilled} if self.undistilled is not None else {})}, tmp)
         tmp.replace(self.out / CHECKPOINT_FILE)
         write_curves(self.out / CURVES_FILE, self.curves, self.members)
         self.last_ckpt = time.perf_counter()
@@ -352,6 +362,9 @@ class _Run:
         """Phase 1: seed the replay with planner episodes and learn from them (if configured), then
         collect ε-greedy episodes of every θ and learn, iteration by iteration."""
         cfg, scenario = self.config.drqn, self.scenario
+        if self.checked:  # resumed or adopted after phase 1: its DRQN may be distilled since, and stays as it is
+            self.drqn.eval().requires_grad_(False)
+            return
         self.drqn.train()
         planner = PlannerAgent(scenario, self.eta)
         if self.done["drqn"] == 0 and cfg.pretrain_steps > 0 and cfg.pretrain_episodes > 0:
@@ -394,6 +407,7 @@ class _Run:
 
         add(TableAgent(q_emp, self.eta, self.members), 0)
         z, teacher, length = joined()
+        self.undistilled = {k: v.clone() for k, v in self.drqn.state_dict().items()}
         drqn = self.drqn.train().requires_grad_(True)
         opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
@@ -419,7 +433,8 @@ class _Run:
                 if step % 50 == 0:
                     bar.set_postfix(ce=f"{loss.mean().item():.3f}")
         self.drqn.eval().requires_grad_(False)
-        self.done["distill"] = cfg.distill_steps
+        with self.lock:  # a checkpoint beside sees both or neither
+            self.done["distill"], self.undistilled = cfg.distill_steps, None
         self.distilled = np.isfinite(q_emp).reshape(n, -1).mean(1)
         self.teacher_replay = None  # read once: the copy of the main iterations' replay is no longer needed
 
@@ -535,6 +550,7 @@ class _Run:
         self.target.load_state_dict(best["target"])
         self.teacher_replay = best.get("replay")
         self.best = None
+        self.checked = True
 
     def _snapshot(self) -> dict:
         return {"drqn": {n: v.detach().clone() for n, v in self.drqn.state_dict().items()},
