@@ -16,7 +16,7 @@ from inference.methods import make_method
 from inference.supervised import (META_FILE, WEIGHTS_FILE, Classifier, SupervisedConfig, SupervisedMethod,
                                   is_trained_for, load_supervised, predictor_budget, train_classifier,
                                   train_supervised_bank)
-from recorder import make_agent, parse_scenario, read, simulate
+from recorder import load_scenario, make_agent, parse_scenario, read, simulate
 
 
 def test_trajectory_weights_the_action_uniformly(rescue, rescue_recordings):
@@ -80,18 +80,21 @@ def test_shipped_bank_has_the_supervised_baseline_of_its_own_trajectories(rescue
 
 def test_supervised_budget_is_the_predictors_dataset_and_presentations():
     """The classifier sees the predictor's dataset as many times over as the predictor's steps presented
-    trajectories: per-θ predictors (rescue's full preset) 800 per θ, 12 epochs; shared predictors on 512 θ
-    train 32 θ per step on 50 trajectories per θ (800 · 32 / 512), 3 epochs, not 800 per θ of all 512."""
+    trajectories: per-θ predictors (rescue's full preset, as its bank.json resolves it: 2400 steps of 4
+    episodes) 800 per θ, 12 epochs; shared predictors on 512 θ train 32 θ per step on 50 trajectories per θ
+    (800 · 32 / 512), 12 epochs, not 800 per θ of all 512."""
     from inference.supervised import supervised_epochs
-    from inference.training import preset
+    from inference.training import networks, preset
+    from inference.training.config import resolved_config
 
-    members = dataclasses.asdict(preset("full").replace(predictor={"model": "members"}))
-    assert predictor_budget(members, 32) == (800, 600 * 16 * 32)
+    rescue = load_scenario("rescue")
+    members = resolved_config(rescue, preset("full", **networks("members")))
+    assert predictor_budget(members, 32) == (800, 2400 * 4 * 32)
     assert supervised_epochs(members, 32) == 12
     shared = dataclasses.asdict(preset("full").replace(predictor={"model": "shared"}))
-    assert predictor_budget(shared, 512) == (50, 600 * 4 * 32)
-    assert supervised_epochs(shared, 512) == 3
-    assert predictor_budget(shared, 20) == (800, 600 * 4 * 20)  # fewer θ than a step's share: every θ, every step
+    assert predictor_budget(shared, 512) == (50, 2400 * 4 * 32)
+    assert supervised_epochs(shared, 512) == 12
+    assert predictor_budget(shared, 20) == (800, 2400 * 4 * 20)  # fewer θ than a step's share: every θ, every step
     legacy = {"predictor_episodes": 200, "predictor_steps": 300, "predictor_batch": 8}
     assert predictor_budget(legacy, 32) == (200, 300 * 8 * 32)
 
