@@ -122,7 +122,8 @@ def test_distillation_brings_the_drqns_policy_nearer_the_person(tiny, tmp_path, 
 def test_distill_config_is_checked():
     for change, field in (({"distill_steps": -1}, "distill_steps"), ({"distill_batch": 0}, "distill_batch"),
                           ({"distill_episodes": 0}, "distill_episodes"), ({"distill_lr": 0.0}, "distill_lr"),
-                          ({"distill_rounds": 0}, "distill_rounds"), ({"distill_rollout": "eps"}, "distill_rollout")):
+                          ({"distill_rounds": 0}, "distill_rounds"), ({"distill_rollout": "eps"}, "distill_rollout"),
+                          ({"distill_table_episodes": -1}, "distill_table_episodes")):
         with pytest.raises(ValueError, match=f"drqn.{field}"):
             preset("quick", drqn=change)
 

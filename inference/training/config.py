@@ -175,7 +175,11 @@ class DRQNConfig:
     """how the DRQN acts in its DAgger rounds' episodes: ``greedy`` (argmax Q, the controller the per-θ check
     measures) or ``boltzmann`` (softmax(η Q), the person model inference reads)"""
     distill_episodes: int = 16
-    """episodes per θ of the agent acting by Q_emp that the distillation fits on"""
+    """episodes per θ of the agent acting by Q_emp that the distillation fits on first (and of the DRQN's own
+    in each DAgger round)"""
+    distill_table_episodes: int = 0
+    """fresh episodes per θ of the agent acting by Q_emp added in every round too (0: only the first
+    ``distill_episodes``)"""
     distill_batch: int = 8
     """episodes per θ per distillation step (a shared DRQN: of ``theta_batch`` θ per step)"""
     distill_lr: float = 1e-3
@@ -366,6 +370,8 @@ class TrainConfig:
             raise ValueError(f"drqn.branch_weight must be non-negative, got {self.drqn.branch_weight}")
         if self.drqn.distill_steps < 0:
             raise ValueError(f"drqn.distill_steps must be non-negative, got {self.drqn.distill_steps}")
+        if self.drqn.distill_table_episodes < 0:
+            raise ValueError(f"drqn.distill_table_episodes must be non-negative, got {self.drqn.distill_table_episodes}")
         for name in ("distill_episodes", "distill_batch", "distill_rounds"):
             if getattr(self.drqn, name) < 1:
                 raise ValueError(f"drqn.{name} must be at least 1, got {getattr(self.drqn, name)}")
@@ -407,7 +413,7 @@ PRESETS: dict[str, TrainConfig] = {
 ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
                      "branch_actions": False, "branch_steps": 16, "branch_weight": 1.0,
                      "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy", "distill_episodes": 16,
-                     "distill_batch": 8, "distill_lr": 1e-3}
+                     "distill_batch": 8, "distill_lr": 1e-3, "distill_table_episodes": 0}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 

@@ -394,8 +394,8 @@ class _Run:
         q_table, theta = torch.from_numpy(q_emp).float(), torch.arange(n)[:, None, None]
         pool = {"z": [], "teacher": [], "length": []}  # episodes per θ, the teacher's Q at each step
 
-        def add(agent, round_: int) -> None:
-            ep = run_episodes(self.scenario, agent, cfg.distill_episodes, E.DISTILL + round_ * cfg.distill_episodes,
+        def add(agent, round_: int, episodes: int = cfg.distill_episodes, stream: int = 0) -> None:
+            ep = run_episodes(self.scenario, agent, episodes, E.DISTILL + (stream << 32) + round_ * episodes,
                               self.config.seed, members=self.members)
             z = torch.from_numpy(ep.z).long()
             pool["z"].append(z)
@@ -405,7 +405,10 @@ class _Run:
         def joined() -> tuple[torch.Tensor, ...]:
             return tuple(torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
 
-        add(TableAgent(q_emp, self.eta, self.members), 0)
+        table = TableAgent(q_emp, self.eta, self.members)
+        add(table, 0)
+        if cfg.distill_table_episodes:  # fresh ones every round (their own episode indices)
+            add(table, 0, cfg.distill_table_episodes, stream=1)
         z, teacher, length = joined()
         self.undistilled = {k: v.clone() for k, v in self.drqn.state_dict().items()}
         drqn = self.drqn.train().requires_grad_(True)
@@ -416,6 +419,8 @@ class _Run:
                 if step and step % per_round == 0:  # DAgger: the student's own episodes, the teacher's labels
                     drqn.eval().requires_grad_(False)
                     add(self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), step // per_round)
+                    if cfg.distill_table_episodes:
+                        add(table, step // per_round, cfg.distill_table_episodes, stream=1)
                     drqn.train().requires_grad_(True)
                     z, teacher, length = joined()
                 rows = self.rows(drqn, cfg.theta_batch, (10,), step)
