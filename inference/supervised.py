@@ -200,7 +200,8 @@ def predictor_budget(train_config: dict, n_theta: int) -> tuple[int, int]:
     episodes, steps = int(p["episodes"]), int(p["steps"])
     if p.get("model") != "shared":
         return episodes, steps * int(p["batch"]) * n_theta
-    config = PredictorConfig(model="shared", theta_batch=int(p["theta_batch"]), min_episodes=int(p["min_episodes"]))
+    config = PredictorConfig(model="shared", theta_batch=int(p["theta_batch"]), min_episodes=int(p["min_episodes"]),
+                             data_thetas=int(p.get("data_thetas", p["theta_batch"])))  # before the field: the step's θ
     per_step = min(n_theta, config.theta_batch or n_theta)
     return data_episodes(n_theta, config, episodes), steps * int(p["shared_batch"]) * per_step
 

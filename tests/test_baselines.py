@@ -81,8 +81,9 @@ def test_shipped_bank_has_the_supervised_baseline_of_its_own_trajectories(rescue
 def test_supervised_budget_is_the_predictors_dataset_and_presentations():
     """The classifier sees the predictor's dataset as many times over as the predictor's steps presented
     trajectories: per-θ predictors (rescue's full preset, as its bank.json resolves it: 2400 steps of 4
-    episodes) 800 per θ, 12 epochs; shared predictors on 512 θ train 32 θ per step on 50 trajectories per θ
-    (800 · 32 / 512), 12 epochs, not 800 per θ of all 512."""
+    episodes) 800 per θ, 12 epochs; shared predictors on 512 θ train 32 θ per step on 200 trajectories per θ
+    (800 · 128 / 512), 3 epochs, not 800 per θ of all 512; a bank written before ``data_thetas`` held those of
+    its step's 32 θ (50 per θ)."""
     from inference.supervised import supervised_epochs
     from inference.training import networks, preset
     from inference.training.config import resolved_config
@@ -92,8 +93,10 @@ def test_supervised_budget_is_the_predictors_dataset_and_presentations():
     assert predictor_budget(members, 32) == (800, 2400 * 4 * 32)
     assert supervised_epochs(members, 32) == 12
     shared = dataclasses.asdict(preset("full").replace(predictor={"model": "shared"}))
-    assert predictor_budget(shared, 512) == (50, 2400 * 4 * 32)
-    assert supervised_epochs(shared, 512) == 12
+    assert predictor_budget(shared, 512) == (200, 2400 * 4 * 32)
+    assert supervised_epochs(shared, 512) == 3
+    older = {**shared, "predictor": {k: v for k, v in shared["predictor"].items() if k != "data_thetas"}}
+    assert predictor_budget(older, 512) == (50, 2400 * 4 * 32)
     assert predictor_budget(shared, 20) == (800, 2400 * 4 * 20)  # fewer θ than a step's share: every θ, every step
     legacy = {"predictor_episodes": 200, "predictor_steps": 300, "predictor_batch": 8}
     assert predictor_budget(legacy, 32) == (200, 300 * 8 * 32)

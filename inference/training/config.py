@@ -238,9 +238,12 @@ class PredictorConfig:
     row per (θ, cell) as ``drqn.observation_skip`` (the blind predictor's too). Refitted on one DRQN with the
     skip: ``hundred`` 0.847 → 0.860, ``nine`` 0.800 → 0.783 (one draw each): no gain, not the default"""
     theta_batch: int = 32
-    """shared predictors' configurations per gradient step (as ``drqn.theta_batch``); their datasets then
-    hold ``episodes · theta_batch / Θ`` episodes per θ, at least ``min_episodes``, so the data and its cost
-    stay those of ``theta_batch`` configurations"""
+    """shared predictors' configurations per gradient step (as ``drqn.theta_batch``)"""
+    data_thetas: int = 128
+    """shared predictors' datasets hold ``episodes · data_thetas / Θ`` episodes per θ (at least ``min_episodes``, at
+    most ``episodes``), so the data and its cost stay those of ``data_thetas`` configurations. 32 (the step's θ,
+    the rule before) left `hundred`'s shared predictors 200 episodes per θ: 128 took learned / exact on its seed 1
+    from 0.941 to 0.968 on the same DRQN (docs/learned.md)"""
     min_episodes: int = 16
     """fewest trajectories per θ of shared predictors"""
     episodes: int = 800
@@ -328,7 +331,7 @@ class TrainConfig:
         positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "shared_batch_episodes",
                              "replay_episodes", "shared_hidden"),
                     "predictor": ("episodes", "min_episodes", "steps", "shared_batch", "shared_hidden", "budget",
-                                  "min_batch"),
+                                  "min_batch", "data_thetas"),
                     "blind": ("episodes", "steps"),
                     "schedule": ("eval_episodes",)}
         for group, names in positive.items():
@@ -528,11 +531,11 @@ def theta_rows(n_theta: int, theta_batch: int, seed: int, key: tuple[int, ...], 
 
 
 def data_episodes(n_theta: int, config: PredictorConfig, episodes: int) -> int:
-    """Trajectories per θ of a predictor's dataset: ``episodes``, or for shared predictors trained on
-    ``theta_batch`` θ per step, ``episodes · theta_batch / Θ`` (at least ``min_episodes``)."""
-    if config.model != "shared" or theta_epoch(n_theta, config.theta_batch) == 1:
+    """Trajectories per θ of a predictor's dataset: ``episodes``, or for shared predictors of more than
+    ``data_thetas`` θ, ``episodes · data_thetas / Θ`` (at least ``min_episodes``)."""
+    if config.model != "shared" or n_theta <= config.data_thetas:
         return episodes
-    return max(config.min_episodes, -(-episodes * config.theta_batch // n_theta))
+    return max(config.min_episodes, -(-episodes * config.data_thetas // n_theta))
 
 
 def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
