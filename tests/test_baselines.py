@@ -80,7 +80,7 @@ def test_shipped_bank_has_the_supervised_baseline_of_its_own_trajectories(rescue
 
 def test_supervised_budget_is_the_predictors_dataset_and_presentations():
     """The classifier sees the predictor's dataset as many times over as the predictor's steps presented
-    trajectories: per-θ predictors (rescue's full preset, as its bank.json resolves it: 2400 steps of 4
+    trajectories: per-θ predictors (rescue's full preset, as its bank.json resolves it: 600 steps of 16
     episodes) 800 per θ, 12 epochs; shared predictors on 512 θ train 32 θ per step on 200 trajectories per θ
     (800 · 128 / 512), 3 epochs, not 800 per θ of all 512; a bank written before ``data_thetas`` held those of
     its step's 32 θ (50 per θ)."""
@@ -90,9 +90,9 @@ def test_supervised_budget_is_the_predictors_dataset_and_presentations():
 
     rescue = load_scenario("rescue")
     members = resolved_config(rescue, preset("full", **networks("members")))
-    assert predictor_budget(members, 32) == (800, 2400 * 4 * 32)
+    assert predictor_budget(members, 32) == (800, 600 * 16 * 32)
     assert supervised_epochs(members, 32) == 12
-    shared = dataclasses.asdict(preset("full").replace(predictor={"model": "shared"}))
+    shared = dataclasses.asdict(preset("full").replace(predictor={"model": "shared", "steps": 2400}))  # as resolved
     assert predictor_budget(shared, 512) == (200, 2400 * 4 * 32)
     assert supervised_epochs(shared, 512) == 3
     older = {**shared, "predictor": {k: v for k, v in shared["predictor"].items() if k != "data_thetas"}}

@@ -423,7 +423,7 @@ def test_the_budget_line_says_where_the_iterations_come_from():
     product = f"0.08 · {world.n_masks} rescued sets · {world.n_free} cells · horizon 30 · 4 (⌈Θ / 8⌉) = {4 * plain}"
     assert line.startswith(f"five (32 configurations): shared DRQN, {4 * plain} iterations ({product})"), line
     assert f"then up to 2 more rounds of {round(0.25 * 4 * plain)}" in line and line.endswith(
-        "per-θ predictors, 2400 steps of 13 episodes per θ")  # 3e7 / (32 θ · 31 · 2400) = 12.6
+        "per-θ predictors, 1955 steps")  # 31027200 / (32 θ · 31 · 16) = 1954.8
     cap = plain // 2
     capped = describe_budget(scenario, preset("full", seed=0, drqn={"min_iterations": 1, "max_iterations": cap}))
     assert (f"{cap} iterations (0.08 · {world.n_masks} rescued sets · {world.n_free} cells · horizon 30 = {plain}, at the "
@@ -492,24 +492,26 @@ def test_drqn_stepper_is_forward_bit_for_bit(theta_weights, dueling, skip, reado
             step(z[:2, :, :1])
 
 
-def test_per_theta_predictors_batch_comes_from_the_budget(rescue):
-    """``predictor.batch`` 0: per-θ predictors get ``budget / (Θ · (horizon + 1) · steps)`` episodes per step
-    (rescue: 3e7 / (32 · 101 · 2400) = 3.9 → 4), within [min_batch, max_batch]; a set batch is kept; shared
-    predictors keep ``shared_batch``; bad values are refused."""
+def test_predictor_steps_come_from_the_budget(rescue):
+    """``predictor.steps`` 0: per-θ predictors get ``budget / (Θ · (horizon + 1) · batch)`` steps (rescue:
+    600, what it always had), within [min_steps, max_steps]; shared ones ``max_steps``; the blind predictor twice
+    the predictor's; set steps are kept; bad values are refused."""
     import dataclasses
 
     from inference.training.config import resolve
 
     full = preset("full", seed=0, **networks("members"))
-    assert resolve(rescue, full).predictor.batch == 4
-    half = dataclasses.replace(rescue, horizon=40)  # 3e7 / (32 · 41 · 2400) = 9.5
-    assert resolve(half, full).predictor.batch == 10
-    assert resolve(half, full.replace(predictor={"max_batch": 8})).predictor.batch == 8
-    assert resolve(rescue, full.replace(predictor={"budget": 1})).predictor.batch == 4  # the floor
-    assert resolve(rescue, full.replace(predictor={"batch": 16})).predictor.batch == 16
+    r = resolve(rescue, full)
+    assert (r.predictor.steps, r.predictor.batch, r.blind.steps) == (600, 16, 1200)
+    half = dataclasses.replace(rescue, horizon=40)  # 31027200 / (32 · 41 · 16) = 1478
+    assert resolve(half, full).predictor.steps == 1478
+    assert resolve(half, full.replace(predictor={"max_steps": 1000})).predictor.steps == 1000
+    assert resolve(rescue, full.replace(predictor={"budget": 1})).predictor.steps == 600  # the floor
+    assert resolve(rescue, full.replace(predictor={"steps": 77})).predictor.steps == 77
+    assert resolve(rescue, full.replace(predictor={"steps": 77}, blind={"steps": 5})).blind.steps == 5
     shared = resolve(rescue, preset("full", seed=0, **networks("shared")))
-    assert shared.predictor.step_batch == shared.predictor.shared_batch
-    with pytest.raises(ValueError, match="predictor.batch must be non-negative"):
-        full.replace(predictor={"batch": -1})
-    with pytest.raises(ValueError, match="predictor.max_batch"):
-        full.replace(predictor={"min_batch": 8, "max_batch": 4})
+    assert (shared.predictor.steps, shared.blind.steps) == (2400, 4800)
+    with pytest.raises(ValueError, match="predictor.steps must be non-negative"):
+        full.replace(predictor={"steps": -1})
+    with pytest.raises(ValueError, match="predictor.max_steps"):
+        full.replace(predictor={"min_steps": 800, "max_steps": 400})

@@ -248,23 +248,24 @@ class PredictorConfig:
     """fewest trajectories per θ of shared predictors"""
     episodes: int = 800
     """trajectories of π_θ per θ"""
-    steps: int = 2400
-    """gradient steps. 600 (the default before) left the fit short where moves and readings are noisy:
-    refitted on the same DRQNs, 2400 took learned / exact on ``ward`` from 0.909 to 0.958, ``hundred`` 0.927 →
-    0.961, ``yard`` 0.933 → 0.959, ``nine`` 0.915 → 0.918 (docs/learned.md)"""
-    batch: int = 0
-    """episodes per θ per step of per-θ predictors (the blind predictor's too); 0: derived by :func:`resolve`,
-    ``budget / (Θ · (horizon + 1) · steps)`` within [``min_batch``, ``max_batch``], so a fit's cost is
-    ``budget`` padded episode-steps wherever that bound allows (the scenario's size sets the batch, not the steps:
-    on ``ward`` 2400 steps of 4 episodes gave 0.952, of 16 0.958, 600 of 16 0.909). Shared predictors use
-    ``shared_batch``"""
-    budget: int = 30_000_000
-    """padded episode-steps (Θ · batch · (horizon + 1) · steps) of a per-θ fit whose batch is derived: the cost
-    ``rescue``'s fit had at 600 steps of 16 episodes (32 θ, horizon 100)"""
-    min_batch: int = 4
-    """fewest episodes per θ per step of a derived batch"""
-    max_batch: int = 16
-    """most episodes per θ per step of a derived batch"""
+    steps: int = 0
+    """gradient steps; 0: derived by :func:`resolve`. Shared predictors take ``max_steps``; per-θ ones
+    ``budget / (Θ · (horizon + 1) · batch)`` within [``min_steps``, ``max_steps``], so that their fit costs what
+    ``rescue``'s always did and smaller scenarios fit longer (``rescue`` 600, ``yard`` 1138, ``ward`` 1995,
+    ``cellar`` 800, ``corridor`` 2400). 600 everywhere (the rule before) left the fit short where moves and readings
+    are noisy: refitted on the same DRQNs, 2400 took learned / exact on ``ward`` from 0.909 to 0.958, ``hundred``
+    0.927 → 0.961, ``yard`` 0.933 → 0.959, ``nine`` 0.915 → 0.918 (docs/learned.md). Steps, not a smaller batch:
+    2400 steps of 4 episodes on ``rescue`` (its cost in episodes) took its whole run from 12:54 to 17:08 on 2
+    cores, a small batch's fixed cost per step and its threads' contention"""
+    min_steps: int = 600
+    """fewest derived steps of per-θ predictors"""
+    max_steps: int = 2400
+    """most derived steps (shared predictors': these)"""
+    budget: int = 31_027_200
+    """padded episode-steps (Θ · batch · (horizon + 1) · steps) of a per-θ fit whose steps are derived:
+    ``rescue``'s 600 steps of 16 episodes (32 θ, horizon 100)"""
+    batch: int = 16
+    """episodes per θ per step of per-θ predictors (the blind predictor's too)"""
     shared_batch: int = 4
     """episodes per θ per step of shared predictors"""
 
@@ -284,9 +285,9 @@ class BlindConfig:
 
     episodes: int = 800
     """trajectories per θ"""
-    steps: int = 4800
-    """gradient steps (twice the predictor's, of the predictor's batch: the explorer's episodes are longer, and
-    its end head learns slowly)"""
+    steps: int = 0
+    """gradient steps; 0: twice the predictor's (the explorer's episodes are longer, and its end head learns
+    slowly)"""
     agent: str = "explorer"
     """agent whose trajectories train it: explorer or random (θ-blind), or planner (an ablation that
     lets θ-specific behaviour leak into the trajectory baseline)"""
@@ -330,19 +331,20 @@ class TrainConfig:
             raise ValueError(f"likelihood must be one of {', '.join(LIKELIHOODS)}, got {self.likelihood!r}")
         positive = {"drqn": ("collect_episodes", "grad_steps", "batch_episodes", "shared_batch_episodes",
                              "replay_episodes", "shared_hidden"),
-                    "predictor": ("episodes", "min_episodes", "steps", "shared_batch", "shared_hidden", "budget",
-                                  "min_batch", "data_thetas"),
-                    "blind": ("episodes", "steps"),
+                    "predictor": ("episodes", "min_episodes", "batch", "shared_batch", "shared_hidden", "budget",
+                                  "min_steps", "data_thetas"),
+                    "blind": ("episodes",),
                     "schedule": ("eval_episodes",)}
         for group, names in positive.items():
             for name in names:
                 if getattr(getattr(self, group), name) < 1:
                     raise ValueError(f"{group}.{name} must be at least 1")
-        if self.predictor.batch < 0:
-            raise ValueError(f"predictor.batch must be non-negative (0: derived), got {self.predictor.batch}")
-        if self.predictor.max_batch < self.predictor.min_batch:
-            raise ValueError(f"predictor.max_batch ({self.predictor.max_batch}) must be at least predictor.min_batch "
-                             f"({self.predictor.min_batch})")
+        for group in ("predictor", "blind"):
+            if getattr(self, group).steps < 0:
+                raise ValueError(f"{group}.steps must be non-negative (0: derived), got {getattr(self, group).steps}")
+        if self.predictor.max_steps < self.predictor.min_steps:
+            raise ValueError(f"predictor.max_steps ({self.predictor.max_steps}) must be at least predictor.min_steps "
+                             f"({self.predictor.min_steps})")
         for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "extra_rounds"):
             if getattr(self.drqn, name) < 0:
                 raise ValueError(f"drqn.{name} must be non-negative")
@@ -552,8 +554,10 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
     if config.predictor.model == "auto":
         kind = "members" if scenario.n_theta <= config.predictor.max_members else "shared"
         config = config.replace(predictor={"model": kind})
-    if config.predictor.batch == 0 and config.predictor.model == "members":  # shared ones use shared_batch
-        config = config.replace(predictor={"batch": derived_batch(scenario, config.predictor)})
+    if config.predictor.steps == 0:
+        config = config.replace(predictor={"steps": derived_steps(scenario, config.predictor)})
+    if config.blind.steps == 0:
+        config = config.replace(blind={"steps": 2 * config.predictor.steps})
     d = config.drqn
     if d.iterations > 0:
         return config
@@ -561,12 +565,14 @@ def resolve(scenario: Scenario, config: TrainConfig) -> TrainConfig:
                                                       d.max_iterations))})
 
 
-def derived_batch(scenario: Scenario, p: PredictorConfig) -> int:
-    """Episodes per θ per step of per-θ predictors whose ``batch`` is 0: ``budget / (Θ · (horizon + 1) ·
-    steps)``, rounded, within [``min_batch``, ``max_batch``] (``rescue``: 4, ``ward``: 13, ``yard``: 7). Θ is
-    the scenario's, so θ groups trained apart get the same batch."""
-    per_episode = scenario.n_theta * (scenario.horizon + 1) * p.steps
-    return int(min(max(round(p.budget / per_episode), p.min_batch), p.max_batch))
+def derived_steps(scenario: Scenario, p: PredictorConfig) -> int:
+    """Gradient steps of predictors whose ``steps`` is 0: ``max_steps`` for shared ones (a step's cost does not grow
+    with Θ), else ``budget / (Θ · (horizon + 1) · batch)``, rounded, within [``min_steps``, ``max_steps``]. Θ is
+    the scenario's, so θ groups trained apart get the same steps."""
+    if p.model == "shared":
+        return p.max_steps
+    per_step = scenario.n_theta * (scenario.horizon + 1) * p.batch
+    return int(min(max(round(p.budget / per_step), p.min_steps), p.max_steps))
 
 
 def _visit_every(scenario: Scenario, d: DRQNConfig) -> int:
@@ -602,8 +608,7 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
     kind = {"shared": "shared", "members": "per-θ"}
     distill = (f", distilled to its replay's empirical MDP in {d.distill_steps} steps" if d.distill_steps else "")
     return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "
-            f"({why}){extra}{distill}; {kind.get(p.model, p.model)} predictors, {p.steps} steps of {p.step_batch} "
-            f"episodes per θ")
+            f"({why}){extra}{distill}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")
 
 
 def resolved_config(scenario: Scenario, config: TrainConfig) -> dict:
