@@ -345,9 +345,10 @@ class TrainConfig:
         if self.predictor.max_steps < self.predictor.min_steps:
             raise ValueError(f"predictor.max_steps ({self.predictor.max_steps}) must be at least predictor.min_steps "
                              f"({self.predictor.min_steps})")
-        for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "extra_rounds"):
+        for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "extra_rounds",
+                     "distill_steps", "distill_table_episodes"):
             if getattr(self.drqn, name) < 0:
-                raise ValueError(f"drqn.{name} must be non-negative")
+                raise ValueError(f"drqn.{name} must be non-negative, got {getattr(self.drqn, name)}")
         exploration_parts(self.drqn.exploration)
         theta_terms(self.drqn.theta_terms)
         if self.drqn.model == "members":  # what only a shared DRQN has: refused, not silently ignored
@@ -373,10 +374,6 @@ class TrainConfig:
             raise ValueError(f"drqn.branch_steps must be at least 1, got {self.drqn.branch_steps}")
         if self.drqn.branch_weight < 0:
             raise ValueError(f"drqn.branch_weight must be non-negative, got {self.drqn.branch_weight}")
-        if self.drqn.distill_steps < 0:
-            raise ValueError(f"drqn.distill_steps must be non-negative, got {self.drqn.distill_steps}")
-        if self.drqn.distill_table_episodes < 0:
-            raise ValueError(f"drqn.distill_table_episodes must be non-negative, got {self.drqn.distill_table_episodes}")
         for name in ("distill_episodes", "distill_batch", "distill_rounds"):
             if getattr(self.drqn, name) < 1:
                 raise ValueError(f"drqn.{name} must be at least 1, got {getattr(self.drqn, name)}")

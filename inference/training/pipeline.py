@@ -406,21 +406,25 @@ class _Run:
             return tuple(torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
 
         table = TableAgent(q_emp, self.eta, self.members)
-        add(table, 0)
-        if cfg.distill_table_episodes:  # fresh ones every round (their own episode indices)
-            add(table, 0, cfg.distill_table_episodes, stream=1)
+
+        def add_round(round_: int) -> None:
+            """Round 0: the teacher's episodes; later rounds (DAgger): the student's own, the teacher's labels.
+            With ``distill_table_episodes``, fresh teacher episodes in every round (their own indices)."""
+            add(table if round_ == 0 else self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), round_)
+            if cfg.distill_table_episodes:
+                add(table, round_, cfg.distill_table_episodes, stream=1)
+
+        add_round(0)
         z, teacher, length = joined()
-        self.undistilled = {k: v.clone() for k, v in self.drqn.state_dict().items()}
+        self.undistilled = _state(self.drqn)
         drqn = self.drqn.train().requires_grad_(True)
         opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
         with self._bar(cfg.distill_steps, 0, "drqn distill", "step") as bar:
             for step in range(cfg.distill_steps):
-                if step and step % per_round == 0:  # DAgger: the student's own episodes, the teacher's labels
+                if step and step % per_round == 0:
                     drqn.eval().requires_grad_(False)
-                    add(self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), step // per_round)
-                    if cfg.distill_table_episodes:
-                        add(table, step // per_round, cfg.distill_table_episodes, stream=1)
+                    add_round(step // per_round)
                     drqn.train().requires_grad_(True)
                     z, teacher, length = joined()
                 rows = self.rows(drqn, cfg.theta_batch, (10,), step)
@@ -541,16 +545,7 @@ class _Run:
                 best["replay"] = {k: v.clone() for k, v in self.replay.state_dict().items()}
             self.best = best  # checkpointed with the round, so a resumed round compares against it
             self._iterate(cfg.iterations + r * n_extra, n_extra)
-            ratio, now = self._greedy_ratio(), self._snapshot()
-            if is_shared(self.drqn):  # one network for every θ: keep the version better over all θ
-                if _shared_score(ratio, cfg.min_return_ratio) > _shared_score(best["ratio"], cfg.min_return_ratio):
-                    best = {"ratio": ratio, **now}
-                continue
-            better = (best["ratio"] < cfg.min_return_ratio) & (ratio > best["ratio"])
-            best = {"ratio": torch.where(better, ratio, best["ratio"]),
-                    **{k: {n: torch.where(better.view(-1, *[1] * (v.dim() - 1)), now[k][n], v)
-                           for n, v in best[k].items()} for k in ("drqn", "target")},
-                    **({"replay": best["replay"]} if "replay" in best else {})}
+            best = _keep_best(best, self._greedy_ratio(), self._snapshot(), cfg.min_return_ratio, is_shared(self.drqn))
         self.drqn.load_state_dict(best["drqn"])
         self.target.load_state_dict(best["target"])
         self.teacher_replay = best.get("replay")
@@ -558,8 +553,7 @@ class _Run:
         self.checked = True
 
     def _snapshot(self) -> dict:
-        return {"drqn": {n: v.detach().clone() for n, v in self.drqn.state_dict().items()},
-                "target": {n: v.detach().clone() for n, v in self.target.state_dict().items()}}
+        return {"drqn": _state(self.drqn), "target": _state(self.target)}
 
     def _greedy_ratio(self) -> torch.Tensor:
         """Greedy DRQN / planner return per θ [Θ] on the check's own episodes."""
@@ -675,6 +669,24 @@ class _Split:
                                 state[k] = v.clone()
                             else:
                                 state.setdefault(k, torch.zeros_like(whole))[index] = v
+
+
+def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A copy of ``module``'s weights, unchanged by its later training."""
+    return {n: v.detach().clone() for n, v in module.state_dict().items()}
+
+
+def _keep_best(best: dict, ratio: torch.Tensor, now: dict, bar: float, shared: bool) -> dict:
+    """The per-θ checks' choice between the ``best`` version so far ({"ratio": greedy / planner [Θ], and the
+    state dicts of ``now``'s keys, other keys kept}) and the version ``now`` of greedy ratio ``ratio``: a shared
+    network's better over all θ (:func:`_shared_score`); per-θ members' better θ by θ, where a θ that has met
+    ``bar`` keeps the version that did (so a θ's result does not depend on which θ train beside it)."""
+    if shared:
+        return {"ratio": ratio, **now} if _shared_score(ratio, bar) > _shared_score(best["ratio"], bar) else best
+    better = (best["ratio"] < bar) & (ratio > best["ratio"])
+    return best | {"ratio": torch.where(better, ratio, best["ratio"]),
+                   **{k: {n: torch.where(better.view(-1, *[1] * (v.dim() - 1)), now[k][n], v)
+                          for n, v in best[k].items()} for k in now}}
 
 
 def _shared_score(ratio: torch.Tensor, bar: float) -> tuple[int, float]:
