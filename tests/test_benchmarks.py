@@ -195,3 +195,18 @@ def test_behaviour_ceiling_fits_the_drqn_to_the_person_and_writes_a_bank(rescue,
     assert any(not torch.equal(a, b) for a, b in zip(source.drqn.state_dict().values(), taught.drqn.state_dict().values()))
     before, after = (behaviour_fit(rescue, bank, episodes=2, seed=11) for bank in (source, taught))
     assert after["log_pi_eta_x1"] > before["log_pi_eta_x1"], (before["log_pi_eta_x1"], after["log_pi_eta_x1"])
+
+
+def test_distill_teacher_scores_the_teacher_beside_the_bank(tiny, tiny_bank):
+    """benchmarks/distill_teacher.py on the tiny bank: the distilled DRQN's row is bank.json's, the teacher's
+    rows are per θ, and the teacher acting by argmax Q_emp of a replay that tried every θ's route reaches the
+    planner's return (no planner in the table: Q_emp is the replay's own MDP)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from distill_teacher import teacher_ratios
+
+    rows = teacher_ratios(tiny, tiny_bank, episodes=16)
+    meta = json.loads((tiny_bank / "bank.json").read_text())
+    assert rows["distilled DRQN, greedy (bank.json)"].tolist() == meta["metrics"]["greedy_return_ratio"]
+    assert all(v.shape == (tiny.n_theta,) for v in rows.values())
+    assert ((rows["tried share"] > 0) & (rows["tried share"] < 1)).all()
+    assert rows["teacher, argmax Q_emp"].min() > 0.9, rows

@@ -123,7 +123,8 @@ def test_distill_config_is_checked():
     for change, field in (({"distill_steps": -1}, "distill_steps"), ({"distill_batch": 0}, "distill_batch"),
                           ({"distill_episodes": 0}, "distill_episodes"), ({"distill_lr": 0.0}, "distill_lr"),
                           ({"distill_rounds": 0}, "distill_rounds"), ({"distill_rollout": "eps"}, "distill_rollout"),
-                          ({"distill_table_episodes": -1}, "distill_table_episodes")):
+                          ({"distill_table_episodes": -1}, "distill_table_episodes"),
+                          ({"distill_extra_rounds": -1}, "distill_extra_rounds")):
         with pytest.raises(ValueError, match=f"drqn.{field}"):
             preset("quick", drqn=change)
 
@@ -185,3 +186,53 @@ def test_a_run_stopped_inside_the_distillation_resumes_to_the_same_bank(tiny_ban
     base = load_bank(tiny_bank, tiny)
     for name in ("drqn", "predictor", "blind"):
         assert _same_weights(base, again, name), name
+
+
+@pytest.mark.parametrize("model", ["members", "shared"])
+def test_the_distillations_check_adds_rounds_where_a_theta_falls_short(tiny, tmp_path, monkeypatch, model):
+    """Where the distilled DRQN's greedy return falls below 0.9 of the planner's in some θ, the distillation
+    runs more DAgger rounds (one round's steps each, up to ``distill_extra_rounds``) and keeps every θ's best
+    version: per-θ members θ by θ (a θ that met the bar keeps that version; one a round made worse keeps its
+    earlier one), a shared DRQN the version that brings more θ to the bar. None short: no round."""
+    from inference.training import pipeline
+    from inference.training.config import describe_budget
+
+    n, seen = tiny.n_theta, []
+    ratios = [np.ones(n), np.r_[0.5, np.ones(n - 1)], np.r_[0.7, 0.2, np.ones(n - 2)], np.r_[0.6, np.ones(n - 1)]]
+
+    def scripted(self):  # phase 1's check first, then the distillation's: after its steps and each extra round
+        distilled = len(self.curves["distill"].get("step", []))
+        seen.append((distilled, {k: v.clone() for k, v in self.drqn.state_dict().items()}))
+        return torch.from_numpy(ratios[len(seen) - 1]).float()
+
+    distill, kept = pipeline._Run.distill_drqn, {}
+
+    def recorded(self):  # the DRQN the distillation ends with, as the run holds it
+        distill(self)
+        kept.update({k: v.clone() for k, v in self.drqn.state_dict().items()})
+
+    monkeypatch.setattr(pipeline._Run, "_greedy_ratio", scripted)
+    monkeypatch.setattr(pipeline._Run, "distill_drqn", recorded)
+    config = preset("quick", seed=1, **networks(model)).replace(drqn={"extra_rounds": 0, "distill_extra_rounds": 2})
+    per_round = -(-config.drqn.distill_steps // config.drqn.distill_rounds)
+    assert "200 steps, then up to 2 more DAgger rounds while a θ's greedy return is below 0.9" in describe_budget(
+        tiny, config)
+    assert "DAgger" not in describe_budget(tiny, preset("quick"))  # off by default
+    train(tiny, tmp_path / "bank", config, progress=False)
+    assert [d for d, _ in seen] == [0, 200, 200 + per_round, 200 + 2 * per_round]
+    import polars as pl
+
+    steps = pl.read_parquet(tmp_path / "bank" / "curves.parquet").filter(pl.col("phase") == "distill")["step"]
+    assert steps.n_unique() == 200 + 2 * per_round
+    assert steps.max() == 3 * per_round + 2 * per_round - 1  # the extra rounds go on from the fourth round's start
+    if model == "members":  # θ 0 from the first extra round (0.7 beats 0.5 and 0.6), θ 1 and the rest from before
+        for name, v in kept.items():
+            assert torch.equal(v[0], seen[2][1][name][0]) and torch.equal(v[1:], seen[1][1][name][1:]), name
+    else:  # the first extra round left two θ short, the second one: the second round's version
+        assert all(torch.equal(v, seen[3][1][name]) for name, v in kept.items())
+
+    seen.clear()
+    ratios[1] = np.ones(n)  # none short after the distillation's steps: no round, the bank as distilled
+    train(tiny, tmp_path / "met", config, progress=False)
+    assert [d for d, _ in seen] == [0, 200]
+    assert all(torch.equal(v, seen[1][1][name]) for name, v in kept.items())

@@ -180,6 +180,15 @@ class DRQNConfig:
     distill_table_episodes: int = 0
     """fresh episodes per θ of the agent acting by Q_emp added in every round too (0: only the first
     ``distill_episodes``)"""
+    distill_extra_rounds: int = 0
+    """the distillation's per-θ check (0: off): where the distilled DRQN's greedy return falls below
+    ``min_return_ratio`` of the planner's in some θ (on the check's episodes; the planner only as the yardstick), up
+    to this many more DAgger rounds (one round's steps each, its greedy episodes labelled by Q_emp), every θ keeping
+    its best version as phase 1's check does. The teacher's greedy policy met the bar in the θ the distillation
+    left short (``ward`` / ``yard`` seed 1: θ 10 / 17 at 0.856 / 0.876, their teachers ≥ 1.0). With 2 the rounds
+    lift them (greedy min 0.967 / 0.920, one and two rounds) but cost the person model: learned / exact 0.955 →
+    0.932 and 0.993 → 0.944, ``ward``'s π alone (exact (I) + learned π) 0.960 → 0.940. Not the default
+    (docs/learned.md, "The distillation's own check")"""
     distill_batch: int = 8
     """episodes per θ per distillation step (a shared DRQN: of ``theta_batch`` θ per step)"""
     distill_lr: float = 1e-3
@@ -346,7 +355,7 @@ class TrainConfig:
             raise ValueError(f"predictor.max_steps ({self.predictor.max_steps}) must be at least predictor.min_steps "
                              f"({self.predictor.min_steps})")
         for name in ("iterations", "pretrain_episodes", "pretrain_steps", "demo_episodes", "extra_rounds",
-                     "distill_steps", "distill_table_episodes"):
+                     "distill_steps", "distill_table_episodes", "distill_extra_rounds"):
             if getattr(self.drqn, name) < 0:
                 raise ValueError(f"drqn.{name} must be non-negative, got {getattr(self.drqn, name)}")
         exploration_parts(self.drqn.exploration)
@@ -415,7 +424,8 @@ PRESETS: dict[str, TrainConfig] = {
 ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_readings": False, "skip_position": False,
                      "branch_actions": False, "branch_steps": 16, "branch_weight": 1.0,
                      "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy", "distill_episodes": 16,
-                     "distill_batch": 8, "distill_lr": 1e-3, "distill_table_episodes": 0}
+                     "distill_batch": 8, "distill_lr": 1e-3, "distill_table_episodes": 0,
+                     "distill_extra_rounds": 0}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 
@@ -604,6 +614,10 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
              f"greedy return is below {d.min_return_ratio:g} of the planner's" if d.extra_rounds else "")
     kind = {"shared": "shared", "members": "per-θ"}
     distill = (f", distilled to its replay's empirical MDP in {d.distill_steps} steps" if d.distill_steps else "")
+    if d.distill_steps and d.distill_extra_rounds:
+        rounds = "round" if d.distill_extra_rounds == 1 else "rounds"
+        distill += (f", then up to {d.distill_extra_rounds} more DAgger {rounds} while a θ's greedy return is below "
+                    f"{d.min_return_ratio:g} of the planner's")
     return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "
             f"({why}){extra}{distill}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")
 

@@ -384,8 +384,10 @@ class _Run:
     def distill_drqn(self) -> None:
         """Phase 1b (``drqn.distill_steps``, :mod:`.distill`): fit the DRQN by cross-entropy to softmax(η Q_emp),
         Q_emp solved from the empirical MDP of its replay's true states (no planner), on episodes of the scenario
-        (its readings) by an agent acting by Q_emp. Runs whole or not at all: a run stopped inside it does it
-        again from the DRQN of phase 1."""
+        (its readings) by an agent acting by Q_emp. Its per-θ check (``distill_extra_rounds``): while some θ's
+        greedy return is below ``min_return_ratio`` of the planner's, one more DAgger round, every θ keeping its
+        best version (:func:`_keep_best`). Runs whole or not at all: a run stopped inside it does it again from
+        the DRQN of phase 1."""
         cfg = self.config.drqn
         if cfg.distill_steps == 0 or self.done["distill"] >= cfg.distill_steps:
             return
@@ -415,33 +417,50 @@ class _Run:
                 add(table, round_, cfg.distill_table_episodes, stream=1)
 
         add_round(0)
-        z, teacher, length = joined()
+        data = joined()  # z, teacher's Q, length of the episodes fitted on
         self.undistilled = _state(self.drqn)
         drqn = self.drqn.train().requires_grad_(True)
         opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
-        with self._bar(cfg.distill_steps, 0, "drqn distill", "step") as bar:
-            for step in range(cfg.distill_steps):
-                if step and step % per_round == 0:
-                    drqn.eval().requires_grad_(False)
-                    add_round(step // per_round)
-                    drqn.train().requires_grad_(True)
-                    z, teacher, length = joined()
-                rows = self.rows(drqn, cfg.theta_batch, (10,), step)
-                r = torch.arange(n) if rows is None else torch.from_numpy(rows)
-                idx = torch.from_numpy(self.draws(10, step, rows=rows).integers(z.shape[1], cfg.distill_batch))
-                zb, tb, lb = z[r[:, None], idx], teacher[r[:, None], idx], length[r[:, None], idx]
-                with serving((drqn,), rows):
-                    q, _ = drqn(zb, steps=lb + 1)
-                loss = policy_loss(q, tb, lb, self.eta)
-                opt.zero_grad(set_to_none=True)
-                loss.sum().backward()  # summed over θ: a member's step is the same trained in any group
-                opt.step()
-                self.log("distill", step=step, distill_loss=self._per_theta(loss.detach().double().numpy(), rows))
-                bar.update(1)
-                if step % 50 == 0:
-                    bar.set_postfix(ce=f"{loss.mean().item():.3f}")
-        self.drqn.eval().requires_grad_(False)
+
+        def fit(first: int, last: int, label: str) -> None:
+            """Steps ``first`` .. ``last - 1``; each that begins a round (but the first) adds its DAgger episodes."""
+            nonlocal data
+            with self._bar(last - first, 0, label, "step") as bar:
+                for step in range(first, last):
+                    if step and step % per_round == 0:
+                        drqn.eval().requires_grad_(False)
+                        add_round(step // per_round)
+                        drqn.train().requires_grad_(True)
+                        data = joined()
+                    z, teacher, length = data
+                    rows = self.rows(drqn, cfg.theta_batch, (10,), step)
+                    r = torch.arange(n) if rows is None else torch.from_numpy(rows)
+                    idx = torch.from_numpy(self.draws(10, step, rows=rows).integers(z.shape[1], cfg.distill_batch))
+                    zb, tb, lb = z[r[:, None], idx], teacher[r[:, None], idx], length[r[:, None], idx]
+                    with serving((drqn,), rows):
+                        q, _ = drqn(zb, steps=lb + 1)
+                    loss = policy_loss(q, tb, lb, self.eta)
+                    opt.zero_grad(set_to_none=True)
+                    loss.sum().backward()  # summed over θ: a member's step is the same trained in any group
+                    opt.step()
+                    self.log("distill", step=step, distill_loss=self._per_theta(loss.detach().double().numpy(), rows))
+                    bar.update(1)
+                    if step % 50 == 0:
+                        bar.set_postfix(ce=f"{loss.mean().item():.3f}")
+            drqn.eval().requires_grad_(False)
+
+        fit(0, cfg.distill_steps, "drqn distill")
+        if cfg.distill_extra_rounds:  # its per-θ check: more DAgger rounds while a θ's greedy return falls short
+            best = {"ratio": self._greedy_ratio(), "drqn": _state(self.drqn)}
+            first = -(-cfg.distill_steps // per_round) * per_round  # where the next round would begin
+            for k in range(cfg.distill_extra_rounds):
+                if (best["ratio"] >= cfg.min_return_ratio).all():
+                    break
+                fit(first + k * per_round, first + (k + 1) * per_round, "drqn distill extra")
+                best = _keep_best(best, self._greedy_ratio(), {"drqn": _state(self.drqn)}, cfg.min_return_ratio,
+                                  is_shared(self.drqn))
+            self.drqn.load_state_dict(best["drqn"])
         with self.lock:  # a checkpoint beside sees both or neither
             self.done["distill"], self.undistilled = cfg.distill_steps, None
         self.distilled = np.isfinite(q_emp).reshape(n, -1).mean(1)
