@@ -8,7 +8,6 @@ python benchmarks/distill_teacher.py --scenario FILE --bank DIR [--episodes 64]
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from inference.bank import META_FILE, read_torch_checkpoint
 from inference.training import episodes as E
 from inference.training.distill import TableAgent, empirical_q
 from inference.training.episodes import run_episodes
-from inference.training.pipeline import CHECKPOINT_FILE, return_floor, return_ratio
+from inference.training.pipeline import CHECKPOINT_FILE, explored_scenario, return_floor, return_ratio
 from recorder import load_scenario
 from recorder.agents import PlannerAgent
 
@@ -31,7 +30,7 @@ def teacher_ratios(scenario, bank: Path, episodes: int = 64) -> dict[str, np.nda
     over ``episodes`` evaluation episodes per θ (the bank's own with 64)."""
     meta = json.loads((bank / META_FILE).read_text())
     config, eta = meta["train_config"], meta["eta"]
-    explored = dataclasses.replace(scenario, p_correct=1.0) if config["drqn"].get("trusted_readings") else scenario
+    explored = explored_scenario(scenario, bool(config["drqn"].get("trusted_readings")))
     q = empirical_q(explored, read_torch_checkpoint(bank / CHECKPOINT_FILE)["replay"])
     members = np.arange(scenario.n_theta)
     run = lambda agent: run_episodes(scenario, agent, episodes, E.EVAL, config["seed"],  # noqa: E731

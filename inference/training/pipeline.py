@@ -91,7 +91,7 @@ class _Run:
         self.scenario, self.out, self.config, self.progress = scenario, out, config, progress
         self.members = check_members(scenario, members)
         # the world the DRQN explores (see DRQNConfig.trusted_readings); every other phase reads the scenario's
-        self.explored = dataclasses.replace(scenario, p_correct=1.0) if config.drqn.trusted_readings else scenario
+        self.explored = explored_scenario(scenario, config.drqn.trusted_readings)
         self.whole = members is None  # else a part, for merge_parts
         n = len(self.members)
         self.resolved = resolved_config(scenario, config)
@@ -688,6 +688,12 @@ class _Split:
                                 state[k] = v.clone()
                             else:
                                 state.setdefault(k, torch.zeros_like(whole))[index] = v
+
+
+def explored_scenario(scenario: Scenario, trusted_readings: bool) -> Scenario:
+    """The world the DRQN explores, whose replay the distillation's Q_emp is solved on: ``scenario``, or with
+    ``drqn.trusted_readings`` the same maze with every reading correct."""
+    return dataclasses.replace(scenario, p_correct=1.0) if trusted_readings else scenario
 
 
 def _state(module: torch.nn.Module) -> dict[str, torch.Tensor]:
