@@ -188,12 +188,14 @@ def test_a_run_stopped_inside_the_distillation_resumes_to_the_same_bank(tiny_ban
         assert _same_weights(base, again, name), name
 
 
-@pytest.mark.parametrize("model", ["members", "shared"])
-def test_the_distillations_check_adds_rounds_where_a_theta_falls_short(tiny, tmp_path, monkeypatch, model):
+@pytest.mark.parametrize("model, targeted", [("members", True), ("shared", True), ("shared", False)])
+def test_the_distillations_check_adds_rounds_where_a_theta_falls_short(tiny, tmp_path, monkeypatch, model, targeted):
     """Where the distilled DRQN's greedy return falls below 0.9 of the planner's in some θ, the distillation
     runs more DAgger rounds (one round's steps each, up to ``distill_extra_rounds``) and keeps every θ's best
     version: per-θ members θ by θ (a θ that met the bar keeps that version; one a round made worse keeps its
-    earlier one), a shared DRQN the version that brings more θ to the bar. None short: no round."""
+    earlier one), a shared DRQN the version that brings more θ to the bar. Targeted (the default), a round gives
+    the student's own episodes to the θ still short and fresh teacher episodes to the others; untargeted, its
+    own to every θ. None short: no round."""
     from inference.training import pipeline
     from inference.training.config import describe_budget
 
@@ -211,15 +213,35 @@ def test_the_distillations_check_adds_rounds_where_a_theta_falls_short(tiny, tmp
         distill(self)
         kept.update({k: v.clone() for k, v in self.drqn.state_dict().items()})
 
+    agents, added = {}, []  # the agent of every episode batch the run made; what each pool.add took
+
+    def tagged(scenario, agent, *args, **kwargs):
+        episodes = run_episodes(scenario, agent, *args, **kwargs)
+        agents[id(episodes)] = agent.name
+        return episodes
+
+    def add(self, episodes, instead=None, rows=None):
+        added.append((agents[id(episodes)], instead and agents[id(instead)], None if rows is None else rows.tolist()))
+        return pool_add(self, episodes, instead, rows)
+
+    pool_add = pipeline.DistillPool.add
+    monkeypatch.setattr(pipeline, "run_episodes", tagged)
+    monkeypatch.setattr(pipeline.DistillPool, "add", add)
     monkeypatch.setattr(pipeline._Run, "_greedy_ratio", scripted)
     monkeypatch.setattr(pipeline._Run, "distill_drqn", recorded)
-    config = preset("quick", seed=1, **networks(model)).replace(drqn={"extra_rounds": 0, "distill_extra_rounds": 2})
+    config = preset("quick", seed=1, **networks(model)).replace(drqn={"extra_rounds": 0,
+                                                                      "distill_extra_targeted": targeted})
+    assert config.drqn.distill_extra_rounds == 2  # the default
     per_round = -(-config.drqn.distill_steps // config.drqn.distill_rounds)
-    assert "200 steps, then up to 2 more DAgger rounds while a θ's greedy return is below 0.9" in describe_budget(
+    which = "for θ whose" if targeted else "while a θ's"
+    assert f"200 steps, then up to 2 more DAgger rounds {which} greedy return is below 0.9" in describe_budget(
         tiny, config)
-    assert "DAgger" not in describe_budget(tiny, preset("quick"))  # off by default
+    assert "DAgger" not in describe_budget(tiny, config.replace(drqn={"distill_extra_rounds": 0}))
     train(tiny, tmp_path / "bank", config, progress=False)
     assert [d for d, _ in seen] == [0, 200, 200 + per_round, 200 + 2 * per_round]
+    short = [True] + [False] * (n - 1)  # θ 0 in both extra rounds (θ 1's 0.2 is not kept: see below)
+    extra = ("drqn", "table", short) if targeted else ("drqn", None, None)
+    assert added == [("table", None, None)] + [("drqn", None, None)] * (config.drqn.distill_rounds - 1) + [extra] * 2
     import polars as pl
 
     steps = pl.read_parquet(tmp_path / "bank" / "curves.parquet").filter(pl.col("phase") == "distill")["step"]
@@ -232,7 +254,36 @@ def test_the_distillations_check_adds_rounds_where_a_theta_falls_short(tiny, tmp
         assert all(torch.equal(v, seen[3][1][name]) for name, v in kept.items())
 
     seen.clear()
+    added.clear()
     ratios[1] = np.ones(n)  # none short after the distillation's steps: no round, the bank as distilled
     train(tiny, tmp_path / "met", config, progress=False)
     assert [d for d, _ in seen] == [0, 200]
+    assert added == [("table", None, None)] + [("drqn", None, None)] * (config.drqn.distill_rounds - 1)
     assert all(torch.equal(v, seen[1][1][name]) for name, v in kept.items())
+
+
+def test_the_distillation_pool_gives_each_theta_its_rows_episodes():
+    """DistillPool.add with ``instead``: the θ ``rows`` get the first episodes, the others the second; the
+    teacher's Q is read at each θ's own (rescued set, reading)."""
+    from types import SimpleNamespace
+
+    from inference.training.distill import DistillPool
+
+    r, m, f, a, t = 3, 2, 5, 4, 6
+    q = torch.arange(r * m * f * a, dtype=torch.float32).reshape(r, m, f, a)
+    rng = np.random.default_rng(0)
+
+    def episodes(length: int):
+        return SimpleNamespace(z=rng.integers(f, size=(r, 2, t + 1)), rescued=rng.integers(m, size=(r, 2, t + 1)),
+                               length=np.full((r, 2), length))
+
+    own, instead = episodes(4), episodes(5)
+    pool = DistillPool(q)
+    pool.add(own)
+    pool.add(own, instead, torch.tensor([False, True, False]))
+    z, teacher, length = pool.joined()
+    assert z.shape == (r, 4, t + 1) and length[:, 2:].tolist() == [[5, 5], [4, 4], [5, 5]]
+    for row, src in enumerate((instead, own, instead)):
+        assert torch.equal(z[row, 2:], torch.from_numpy(src.z[row]))
+        assert torch.equal(teacher[row, 2:], q[row, torch.from_numpy(src.rescued[row]), torch.from_numpy(src.z[row])])
+    assert torch.equal(z[:, :2], torch.from_numpy(own.z))

@@ -180,15 +180,19 @@ class DRQNConfig:
     distill_table_episodes: int = 0
     """fresh episodes per θ of the agent acting by Q_emp added in every round too (0: only the first
     ``distill_episodes``)"""
-    distill_extra_rounds: int = 0
+    distill_extra_rounds: int = 2
     """the distillation's per-θ check (0: off): where the distilled DRQN's greedy return falls below
     ``min_return_ratio`` of the planner's in some θ (on the check's episodes; the planner only as the yardstick), up
-    to this many more DAgger rounds (one round's steps each, its greedy episodes labelled by Q_emp), every θ keeping
-    its best version as phase 1's check does. The teacher's greedy policy met the bar in the θ the distillation
-    left short (``ward`` / ``yard`` seed 1: θ 10 / 17 at 0.856 / 0.876, their teachers ≥ 1.0). With 2 the rounds
-    lift them (greedy min 0.967 / 0.920, one and two rounds) but cost the person model: learned / exact 0.955 →
-    0.932 and 0.993 → 0.944, ``ward``'s π alone (exact (I) + learned π) 0.960 → 0.940. Not the default
-    (docs/learned.md, "The distillation's own check")"""
+    to this many more DAgger rounds (one round's steps each; the student's own greedy episodes labelled by Q_emp,
+    for the θ below the bar only where ``distill_extra_targeted``), every θ keeping its best version as phase 1's
+    check does. The teacher's greedy policy met the bar in the θ the distillation left short (``ward`` / ``yard``
+    seed 1: θ 10 / 17 at 0.856 / 0.876, their teachers ≥ 1.0). Targeted rounds lift them to 0.942 / 0.918 with
+    learned / exact 0.955 → 0.973 and 0.993 → 1.021 (docs/learned.md, "The distillation's own check")"""
+    distill_extra_targeted: bool = True
+    """the check's rounds give the student's own greedy episodes to the θ below the bar only and fresh episodes
+    of the teacher to the others, whose data so stays the teacher's. Rounds with every θ's own greedy episodes
+    (False) lifted the same θ (0.967 / 0.920) but cost the person model: learned / exact 0.955 → 0.932 and
+    0.993 → 0.944"""
     distill_batch: int = 8
     """episodes per θ per distillation step (a shared DRQN: of ``theta_batch`` θ per step)"""
     distill_lr: float = 1e-3
@@ -425,7 +429,7 @@ ADDED_DRQN_FIELDS = {"observation_readout": False, "theta_terms": "", "trusted_r
                      "branch_actions": False, "branch_steps": 16, "branch_weight": 1.0,
                      "distill_steps": 0, "distill_rounds": 1, "distill_rollout": "greedy", "distill_episodes": 16,
                      "distill_batch": 8, "distill_lr": 1e-3, "distill_table_episodes": 0,
-                     "distill_extra_rounds": 0}
+                     "distill_extra_rounds": 0, "distill_extra_targeted": False}
 """DRQN fields added after checkpoints were written, with the value their absence means (what such a run
 trained): ``--drqn-from`` compares a checkpoint's DRQN config with them filled in"""
 
@@ -616,7 +620,8 @@ def describe_budget(scenario: Scenario, config: TrainConfig) -> str:
     distill = (f", distilled to its replay's empirical MDP in {d.distill_steps} steps" if d.distill_steps else "")
     if d.distill_steps and d.distill_extra_rounds:
         rounds = "round" if d.distill_extra_rounds == 1 else "rounds"
-        distill += (f", then up to {d.distill_extra_rounds} more DAgger {rounds} while a θ's greedy return is below "
+        which = "for θ whose" if d.distill_extra_targeted else "while a θ's"
+        distill += (f", then up to {d.distill_extra_rounds} more DAgger {rounds} {which} greedy return is below "
                     f"{d.min_return_ratio:g} of the planner's")
     return (f"{scenario.name} ({scenario.n_theta} configurations): {kind.get(d.model, d.model)} DRQN, {d.iterations} iterations "
             f"({why}){extra}{distill}; {kind.get(p.model, p.model)} predictors, {p.steps} steps")

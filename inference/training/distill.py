@@ -105,3 +105,28 @@ def policy_loss(q: torch.Tensor, teacher_q: torch.Tensor, length: torch.Tensor, 
     acted = ((torch.arange(q.shape[-2]) < length[..., None]) & known).float()
     per = -(teacher_pi(teacher_q, eta) * F.log_softmax(eta * q, -1)).sum(-1)
     return (per * acted).sum((1, 2)) / acted.sum((1, 2)).clamp(min=1)
+
+
+class DistillPool:
+    """The distillation's data, round by round: episodes per θ (readings z [R, B, T+1], lengths [R, B]) and the
+    teacher's Q at each step, ``q_table`` [R, M, F, A] at (θ, rescued set, reading)."""
+
+    def __init__(self, q_table: torch.Tensor):
+        self.q_table, self.parts = q_table, {"z": [], "teacher": [], "length": []}
+
+    def add(self, episodes, instead=None, rows: torch.Tensor | None = None) -> None:
+        """Add ``episodes`` (an :class:`~.episodes.Episodes` of every θ); with ``instead`` (as many episodes
+        per θ) and ``rows`` [R] (bool), the θ ``rows`` get ``episodes`` and the others ``instead``."""
+        z, rescued, length = (torch.from_numpy(x).long() for x in (episodes.z, episodes.rescued, episodes.length))
+        if instead is not None:
+            z, rescued, length = (torch.where(rows.view(-1, *[1] * (x.dim() - 1)), x, torch.from_numpy(y).long())
+                                  for x, y in zip((z, rescued, length), (instead.z, instead.rescued, instead.length)))
+        theta = torch.arange(len(z))[:, None, None]
+        self.parts["z"].append(z)
+        self.parts["teacher"].append(self.q_table[theta, rescued, z])
+        self.parts["length"].append(length)
+
+    def joined(self) -> tuple[torch.Tensor, ...]:
+        """(z, the teacher's Q, length) of every episode added, per θ."""
+        return tuple(torch.cat(self.parts[k], 1) for k in ("z", "teacher", "length"))
+

@@ -48,7 +48,7 @@ from .config import ADDED_DRQN_FIELDS, TrainConfig, architecture, data_episodes,
 from .draws import MemberDraws
 from .episodes import Episodes, EpisodeStore, run_episodes
 from .explore import Archive, VisitCounts, anneal, exploration_parts, relabel
-from .distill import TableAgent, empirical_q, policy_loss
+from .distill import DistillPool, TableAgent, empirical_q, policy_loss
 from .prediction import PredictorFit, predictor_losses
 from .rl import QLearner
 
@@ -385,7 +385,8 @@ class _Run:
         """Phase 1b (``drqn.distill_steps``, :mod:`.distill`): fit the DRQN by cross-entropy to softmax(η Q_emp),
         Q_emp solved from the empirical MDP of its replay's true states (no planner), on episodes of the scenario
         (its readings) by an agent acting by Q_emp. Its per-θ check (``distill_extra_rounds``): while some θ's
-        greedy return is below ``min_return_ratio`` of the planner's, one more DAgger round, every θ keeping its
+        greedy return is below ``min_return_ratio`` of the planner's, one more DAgger round (``distill_extra_targeted``:
+        the student's own episodes for those θ only, fresh teacher episodes for the others), every θ keeping its
         best version (:func:`_keep_best`). Runs whole or not at all: a run stopped inside it does it again from
         the DRQN of phase 1."""
         cfg = self.config.drqn
@@ -393,46 +394,42 @@ class _Run:
             return
         q_emp = empirical_q(self.explored, self.replay if self.teacher_replay is None else self.teacher_replay)
         n = len(self.members)
-        q_table, theta = torch.from_numpy(q_emp).float(), torch.arange(n)[:, None, None]
-        pool = {"z": [], "teacher": [], "length": []}  # episodes per θ, the teacher's Q at each step
+        pool = DistillPool(torch.from_numpy(q_emp).float())
 
-        def add(agent, round_: int, episodes: int = cfg.distill_episodes, stream: int = 0) -> None:
-            ep = run_episodes(self.scenario, agent, episodes, E.DISTILL + (stream << 32) + round_ * episodes,
-                              self.config.seed, members=self.members)
-            z = torch.from_numpy(ep.z).long()
-            pool["z"].append(z)
-            pool["teacher"].append(q_table[theta, torch.from_numpy(ep.rescued).long(), z])
-            pool["length"].append(torch.from_numpy(ep.length).long())
-
-        def joined() -> tuple[torch.Tensor, ...]:
-            return tuple(torch.cat(pool[k], 1) for k in ("z", "teacher", "length"))
+        def episodes(agent, round_: int, n_episodes: int = cfg.distill_episodes, stream: int = 0) -> Episodes:
+            return run_episodes(self.scenario, agent, n_episodes, E.DISTILL + (stream << 32) + round_ * n_episodes,
+                                self.config.seed, members=self.members)
 
         table = TableAgent(q_emp, self.eta, self.members)
 
-        def add_round(round_: int) -> None:
+        def add_round(round_: int, short: torch.Tensor | None = None) -> None:
             """Round 0: the teacher's episodes; later rounds (DAgger): the student's own, the teacher's labels.
-            With ``distill_table_episodes``, fresh teacher episodes in every round (their own indices)."""
-            add(table if round_ == 0 else self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), round_)
+            With ``distill_table_episodes``, fresh teacher episodes in every round (their own indices). A round of
+            the check (``short``: the θ [Θ] below the bar) gives the student's own episodes to those θ only and
+            fresh teacher episodes to the others, whose data so stays the teacher's."""
+            own = episodes(table if round_ == 0 else self.drqn_agent(mode=cfg.distill_rollout, eta=self.eta), round_)
+            pool.add(own, None if short is None else episodes(table, round_, stream=2), short)
             if cfg.distill_table_episodes:
-                add(table, round_, cfg.distill_table_episodes, stream=1)
+                pool.add(episodes(table, round_, cfg.distill_table_episodes, stream=1))
 
         add_round(0)
-        data = joined()  # z, teacher's Q, length of the episodes fitted on
+        data = pool.joined()  # z, teacher's Q, length of the episodes fitted on
         self.undistilled = _state(self.drqn)
         drqn = self.drqn.train().requires_grad_(True)
         opt = torch.optim.Adam(drqn.parameters(), lr=cfg.distill_lr)
         per_round = -(-cfg.distill_steps // cfg.distill_rounds)
 
-        def fit(first: int, last: int, label: str) -> None:
-            """Steps ``first`` .. ``last - 1``; each that begins a round (but the first) adds its DAgger episodes."""
+        def fit(first: int, last: int, label: str, short: torch.Tensor | None = None) -> None:
+            """Steps ``first`` .. ``last - 1``; each that begins a round (but the first) adds its DAgger episodes
+            (to the θ ``short`` only, where given: see ``add_round``)."""
             nonlocal data
             with self._bar(last - first, 0, label, "step") as bar:
                 for step in range(first, last):
                     if step and step % per_round == 0:
                         drqn.eval().requires_grad_(False)
-                        add_round(step // per_round)
+                        add_round(step // per_round, short)
                         drqn.train().requires_grad_(True)
-                        data = joined()
+                        data = pool.joined()
                     z, teacher, length = data
                     rows = self.rows(drqn, cfg.theta_batch, (10,), step)
                     r = torch.arange(n) if rows is None else torch.from_numpy(rows)
@@ -457,7 +454,8 @@ class _Run:
             for k in range(cfg.distill_extra_rounds):
                 if (best["ratio"] >= cfg.min_return_ratio).all():
                     break
-                fit(first + k * per_round, first + (k + 1) * per_round, "drqn distill extra")
+                fit(first + k * per_round, first + (k + 1) * per_round, "drqn distill extra",
+                    best["ratio"] < cfg.min_return_ratio if cfg.distill_extra_targeted else None)
                 best = _keep_best(best, self._greedy_ratio(), {"drqn": _state(self.drqn)}, cfg.min_return_ratio,
                                   is_shared(self.drqn))
             self.drqn.load_state_dict(best["drqn"])
