@@ -187,7 +187,7 @@ class DRQNConfig:
     for the θ below the bar only where ``distill_extra_targeted``), every θ keeping its best version as phase 1's
     check does. The teacher's greedy policy met the bar in the θ the distillation left short (``ward`` / ``yard``
     seed 1: θ 10 / 17 at 0.856 / 0.876, their teachers ≥ 1.0). Targeted rounds lift them to 0.942 / 0.918 with
-    learned / exact 0.955 → 0.973 and 0.993 → 1.021 (docs/learned.md, "The distillation's own check")"""
+    learned / exact 0.955 → 0.973 and 0.993 → 1.021 (docs/learned.md, "Targeted rounds")"""
     distill_extra_targeted: bool = True
     """the check's rounds give the student's own greedy episodes to the θ below the bar only and fresh episodes
     of the teacher to the others, whose data so stays the teacher's. Rounds with every θ's own greedy episodes

@@ -129,4 +129,3 @@ class DistillPool:
     def joined(self) -> tuple[torch.Tensor, ...]:
         """(z, the teacher's Q, length) of every episode added, per θ."""
         return tuple(torch.cat(self.parts[k], 1) for k in ("z", "teacher", "length"))
-
