@@ -1,6 +1,8 @@
 """Whether a θ the distilled DRQN leaves short had a teacher that met the bar: per θ, greedy / planner return of
 the bank's DRQN (its bank.json) beside that of the distillation's teacher, Q_emp of the run's replay (its
-checkpoint.pt), acting by argmax Q_emp and by softmax(η Q_emp) at the readings, over the same evaluation episodes.
+checkpoint.pt), acting by argmax Q_emp and by softmax(η Q_emp) at the readings, over the same evaluation episodes;
+and the bank's DRQN on the episodes of the distillation's own check (``drqn.distill_extra_rounds``), as training ran
+it (the shared network as trained, one torch thread): below the bar there, that check trained the θ further.
 Usage:
 python benchmarks/distill_teacher.py --scenario FILE --bank DIR [--episodes 64]
 """
@@ -13,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from inference.bank import META_FILE, read_torch_checkpoint
+from inference.bank import META_FILE, load_bank, read_torch_checkpoint
+from inference.models import torch_threads
 from inference.training import episodes as E
 from inference.training.distill import TableAgent, empirical_q
 from inference.training.episodes import run_episodes
-from inference.training.pipeline import CHECKPOINT_FILE, explored_scenario, return_floor, return_ratio
+from inference.training.pipeline import CHECKPOINT_FILE, evaluate, explored_scenario, return_floor, return_ratio
 from recorder import load_scenario
 from recorder.agents import PlannerAgent
 
@@ -26,7 +29,7 @@ GREEDY_ETA = 1e4  # softmax(η Q) at this η is argmax Q (ties aside)
 
 def teacher_ratios(scenario, bank: Path, episodes: int = 64) -> dict[str, np.ndarray]:
     """Greedy / planner return per θ [Θ] by name: the bank's distilled DRQN (as its bank.json records it, over
-    its 64 evaluation episodes), and the teacher Q_emp of the run's replay acting by argmax and by softmax(η ·),
+    its 64 evaluation episodes, and on the check's episodes), and the teacher Q_emp of the run's replay acting by argmax and by softmax(η ·),
     over ``episodes`` evaluation episodes per θ (the bank's own with 64)."""
     meta = json.loads((bank / META_FILE).read_text())
     config, eta = meta["train_config"], meta["eta"]
@@ -39,6 +42,10 @@ def teacher_ratios(scenario, bank: Path, episodes: int = 64) -> dict[str, np.nda
     rows = {"distilled DRQN, greedy (bank.json)": np.asarray(meta["metrics"]["greedy_return_ratio"])}
     for name, e in (("teacher, argmax Q_emp", GREEDY_ETA), (f"teacher, softmax({eta:g} Q_emp)", eta)):
         rows[name] = return_ratio(run(TableAgent(q, e, members)), planner, return_floor(scenario))
+    with torch_threads(1):  # as the distillation runs with one or two torch threads
+        rows["distilled DRQN, greedy (the check's episodes)"] = evaluate(
+            scenario, load_bank(bank, scenario, as_trained=True).drqn, eta, config["schedule"]["eval_episodes"],
+            config["seed"], first=E.CHECK, members=members, per_theta_only=True)["greedy_return_ratio"]
     rows["tried share"] = np.isfinite(q).reshape(len(q), -1).mean(1)
     return rows
 

@@ -210,3 +210,9 @@ def test_distill_teacher_scores_the_teacher_beside_the_bank(tiny, tiny_bank):
     assert all(v.shape == (tiny.n_theta,) for v in rows.values())
     assert ((rows["tried share"] > 0) & (rows["tried share"] < 1)).all()
     assert rows["teacher, argmax Q_emp"].min() > 0.9, rows
+    import polars as pl
+
+    check = rows["distilled DRQN, greedy (the check's episodes)"]  # the distillation's check, repeated
+    distilled = pl.read_parquet(tiny_bank / "curves.parquet").filter(pl.col("phase") == "distill")["step"].n_unique()
+    assert distilled == meta["train_config"]["drqn"]["distill_steps"]  # the run's check added no round ...
+    assert check.min() >= meta["train_config"]["drqn"]["min_return_ratio"], check  # ... as none is short here
