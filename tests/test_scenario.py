@@ -147,7 +147,7 @@ def test_unreachable_injury_warns_naming_the_cell():
 
 BENCHMARK_SCENARIOS = sorted((Path(__file__).parents[1] / "benchmarks" / "scenarios").glob("*.toml"))
 # the sizes their comments state, and the one that walls injuries off on purpose
-SIZES = {"atrium": 36, "cellar": 24, "corridor": 6, "fork": 24, "hundred": 128, "lanes": 48, "loops": 24, "nine": 512, "ward": 12, "wide": 64, "yard": 24}
+SIZES = {"atrium": 36, "cellar": 24, "corridor": 6, "docks": 48, "fork": 24, "hundred": 128, "lanes": 48, "loops": 24, "nine": 512, "ward": 12, "wide": 64, "yard": 24}
 
 
 @pytest.mark.parametrize("path", BENCHMARK_SCENARIOS, ids=lambda p: p.stem)
