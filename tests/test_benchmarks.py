@@ -216,3 +216,22 @@ def test_distill_teacher_scores_the_teacher_beside_the_bank(tiny, tiny_bank):
     distilled = pl.read_parquet(tiny_bank / "curves.parquet").filter(pl.col("phase") == "distill")["step"].n_unique()
     assert distilled == meta["train_config"]["drqn"]["distill_steps"]  # the run's check added no round ...
     assert check.min() >= meta["train_config"]["drqn"]["min_return_ratio"], check  # ... as none is short here
+
+
+def test_sharpness_scores_the_exact_posterior_sharpened(tiny, tiny_bank):
+    """benchmarks/sharpness.py on the tiny bank: the sharpening is a power and a renormalisation, power 1
+    gives exact's own score, the exact posterior squared scores above exact on the tables' mean P(true θ)
+    (not a proper score: the check the README's "above 1" footnote rests on), and the figures are in range."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import numpy as np
+
+    from sharpness import sharpened, sharpness
+
+    post = np.array([[0.5, 0.3, 0.2], [0.9, 0.1, 0.0]])
+    np.testing.assert_allclose(sharpened(post, 1.0), post, atol=1e-12)
+    np.testing.assert_allclose(sharpened(post, 2.0)[0], np.array([25, 9, 4]) / 38)
+    rows = sharpness(tiny, tiny_bank, episodes=4, powers=(1.0, 2.0))
+    assert rows["exact"]["of_exact"] == 1.0 and abs(rows["exact^1"]["of_exact"] - 1.0) < 1e-9
+    assert 0 < rows["learned"]["mean_p_true"] <= 1 and 0 < rows["exact"]["max_p"] <= 1
+    assert rows["exact"]["entropy"] <= np.log(tiny.n_theta) + 1e-9 and rows["learned"]["log_p_true"] < 0
+    assert rows["exact^2"]["mean_p_true"] > rows["exact"]["mean_p_true"], rows  # exact's posterior is spread here
