@@ -5,13 +5,13 @@ score), its ratio to exact's, the mean largest posterior probability and the mea
 steps, and the mean log P(true θ) over those steps (a proper score, which sharpness cannot game); then the exact
 posterior raised to powers τ and renormalised, scored as the tables score it.
 
-    python benchmarks/sharpness.py --scenario FILE --bank DIR [--episodes 10] [--powers 1.5 2]
+    python benchmarks/sharpness.py --scenario FILE [--bank DIR] [--episodes 10] [--powers 1.5 2]
+
+(without ``--bank``: the shipped bank, as the other behaviour diagnostics)
 """
 
 from __future__ import annotations
 
-import argparse
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +19,8 @@ import torch
 
 from inference import run_batch
 from inference.methods import make_method
-from learned_quality import p_true_scores
-from recorder import load_scenario, make_agent, read, record
+from learned_quality import diagnostic_parser, p_true_scores, planner_recordings
+from recorder import load_scenario
 
 
 def sharpened(posterior: np.ndarray, power: float) -> np.ndarray:
@@ -31,14 +31,11 @@ def sharpened(posterior: np.ndarray, power: float) -> np.ndarray:
     return e / e.sum(1, keepdims=True)
 
 
-def sharpness(scenario, bank: Path, episodes: int = 10, seed: int = 20251213,
+def sharpness(scenario, bank: Path | str | None, episodes: int = 10, seed: int = 20251213,
               powers: tuple[float, ...] = (1.5, 2.0)) -> dict[str, dict[str, float]]:
     """Per row (``exact``, ``learned``, ``exact^τ``): ``mean_p_true`` (the tables' score), ``of_exact``, and for the
     two methods ``max_p``, ``entropy`` and ``log_p_true`` over the recordings' steps 1.. (each recording's own)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        paths = record(scenario, make_agent("planner", scenario), list(range(scenario.n_theta)), episodes, seed,
-                       Path(tmp), {"benchmark": True})
-        recordings = [read(p) for p in paths]
+    recordings = planner_recordings(scenario, episodes, seed)
     blind = [r.without_ground_truth() for r in recordings]  # inference never sees θ*
     truth = [r.ground_truth.theta for r in recordings]  # scoring only
     posts = {name: [t.posterior for t in run_batch(make_method(name, scenario, bank=bank), blind)]
@@ -56,11 +53,8 @@ def sharpness(scenario, bank: Path, episodes: int = 10, seed: int = 20251213,
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="rescue")
-    parser.add_argument("--bank", type=Path, required=True)
-    parser.add_argument("--episodes", type=int, default=10, help="fresh planner recordings per θ")
-    parser.add_argument("--seed", type=int, default=20251213, help="seed of the recordings (unused in training)")
+    parser = diagnostic_parser(__doc__)
+    parser.set_defaults(episodes=10)  # the tables' recordings
     parser.add_argument("--powers", type=float, nargs="*", default=[1.5, 2.0])
     args = parser.parse_args()
     torch.set_num_threads(1)
